@@ -1,0 +1,1 @@
+"""Benchmarks behind ``wamctl bench``; each prints one JSON object."""

@@ -1,0 +1,79 @@
+"""The ``wamctl`` command line.
+
+Each sub-command lives in its own module under :mod:`wamctl.cli` (or
+:mod:`wamctl.bench` for ``wamctl bench ...``) exposing ``register(subparsers)``;
+the module's ``register`` adds a parser whose ``func`` default is called with
+the parsed arguments and returns the exit code.
+
+Exit codes: 0 success, 1 a run failed (safety fault, backend error), 2 bad
+input (the message names the file, field and value), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from ..errors import ConfigError, SafetyFault, WamError
+
+#: Sub-command modules, in the order ``--help`` lists them.
+COMMANDS = (
+    "wamctl.cli.teach",
+    "wamctl.cli.learn",
+    "wamctl.cli.play",
+    "wamctl.cli.move",
+    "wamctl.cli.status",
+    "wamctl.cli.emulate",
+    "wamctl.cli.bench",
+)
+
+
+def _register_all(subparsers: argparse._SubParsersAction, modules: Sequence[str]) -> None:
+    for name in modules:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:  # not written yet: the command simply is not there
+                continue
+            raise
+        module.register(subparsers)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="wamctl",
+        description=("Teach a Barrett WAM a motion, imitate it with dynamic movement primitives "
+                     "and improve it with PoWER (Kober & Peters 2008) - in MuJoCo or on the real "
+                     "arm over CAN. Start with: wamctl learn ballcup"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    from .. import __version__
+    parser.add_argument("--version", action="version", version=f"wamctl {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    _register_all(sub, COMMANDS)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as err:
+        print(f"wamctl: error: {err}", file=sys.stderr)
+        return 2
+    except SafetyFault as err:
+        print(f"wamctl: SAFETY STOP: {err}", file=sys.stderr)
+        return 1
+    except WamError as err:
+        print(f"wamctl: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("wamctl: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

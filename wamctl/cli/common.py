@@ -1,0 +1,91 @@
+"""Options shared by several commands: backend choice, control period, CAN bus.
+
+CAN options follow python-can's names; values not given on the command line
+come from the environment (``CAN_INTERFACE``, ``CAN_CHANNEL``, ``CAN_BITRATE``)
+and then python-can's own config files, in python-can's precedence order.
+"""
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from ..backend import BACKENDS
+from ..errors import ConfigError
+
+
+def positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def period_seconds(text: str) -> float:
+    """A control period in seconds, 0.0005 .. 0.02 (2 kHz .. 50 Hz)."""
+    value = positive_float(text)
+    if not 0.0005 <= value <= 0.02:
+        raise argparse.ArgumentTypeError(f"period must be in [0.0005, 0.02] s, got {text}")
+    return value
+
+
+def add_backend_arguments(parser: argparse.ArgumentParser, *, realtime_default: bool = False) -> None:
+    """``--backend``, ``--period`` and (for ``can``) the python-can bus options."""
+    group = parser.add_argument_group("backend")
+    group.add_argument("--backend", choices=sorted(BACKENDS), default="sim",
+                       help="sim: MuJoCo (default); can: a Barrett WAM (or `wamctl emulate`) on a CAN bus")
+    group.add_argument("--period", type=period_seconds, default=0.002,
+                       help="control period in seconds (default 0.002 = 500 Hz)")
+    if realtime_default:
+        group.add_argument("--lockstep", dest="realtime", action="store_false",
+                           help="sim only: run as fast as possible instead of paced by the wall clock")
+        parser.set_defaults(realtime=True)
+    else:
+        group.add_argument("--realtime", action="store_true",
+                           help="sim only: pace the simulation by the wall clock (default: lockstep, as fast as possible)")
+    add_can_arguments(parser)
+
+
+def add_can_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("CAN bus (python-can names; --backend can)")
+    group.add_argument("-i", "--interface", default=argparse.SUPPRESS,
+                       help="python-can interface, e.g. socketcan, pcan, virtual (env CAN_INTERFACE)")
+    group.add_argument("-c", "--channel", default=argparse.SUPPRESS,
+                       help="channel, e.g. can0 or vcan0 (env CAN_CHANNEL)")
+    group.add_argument("-b", "--bitrate", type=int, default=argparse.SUPPRESS,
+                       help="bitrate in bit/s (the WAM uses 1000000; env CAN_BITRATE)")
+    group.add_argument("--ball-udp", default=argparse.SUPPRESS, metavar="HOST:PORT",
+                       help="where ball positions arrive over UDP for ball-in-a-cup on CAN "
+                            "(default 127.0.0.1:50555)")
+
+
+def can_options(args: argparse.Namespace) -> dict[str, Any]:
+    """The CAN options the user gave explicitly (python-can fills in the rest)."""
+    return {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "ball_udp") if hasattr(args, k)}
+
+
+def backend_options(args: argparse.Namespace) -> dict[str, Any]:
+    """Constructor options for :func:`wamctl.backend.create_backend` from parsed args."""
+    options: dict[str, Any] = {"period": args.period}
+    if args.backend == "sim":
+        options["realtime"] = bool(getattr(args, "realtime", False))
+        scene = getattr(args, "scene", None)
+        if scene is not None:
+            options["scene"] = scene
+    elif args.backend == "can":
+        options.update(can_options(args))
+    else:  # pragma: no cover - argparse choices guard this
+        raise ConfigError("unknown backend", field="--backend", value=args.backend)
+    return options
