@@ -137,6 +137,14 @@ class EpisodicTask(ABC):
         """The best achievable :meth:`noise_free_return`, if known (a reference line)."""
         return None
 
+    def reference_returns(self) -> dict[str, float]:
+        """Named reference levels of :meth:`noise_free_return` drawn as lines on the plot.
+
+        The default is ``{"optimum": self.optimum()}`` when the optimum is known.
+        """
+        best = self.optimum()
+        return {} if best is None else {"optimum": float(best)}
+
     def summarize(self, infos: list[dict[str, Any]]) -> dict[str, float | None]:
         """Summary numbers of one learning run from its rollouts' ``info`` dicts.
 
