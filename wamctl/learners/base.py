@@ -37,12 +37,16 @@ class PolicyStructure:
         for all dimensions: one canonical system); ``None`` for black-box use.
     n_extra : int
         Trailing parameters that are not basis weights (e.g. the goals).
+    feature_scale : ndarray, shape (n_dims,) or None
+        Per-dimension factor on the features (the DMP amplitude scale s_d), so that
+        ā_{t,d} = s_d φ(t)ᵀ θ_d; ``None`` means 1.
     """
 
     n_params: int
     n_dims: int = 1
     features: np.ndarray | None = None
     n_extra: int = 0
+    feature_scale: np.ndarray | None = None
 
     @property
     def n_basis(self) -> int:
