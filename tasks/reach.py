@@ -23,12 +23,16 @@ term of index i to step i, the state terms of index i to step i − 1 (the
 action that led to state i). The T = H step rewards sum exactly to eq. 51.
 
 Positive rewards for PoWER/RWR: the complete return is transformed,
-``r'_{T-1} = exp(R / C*)`` with R = −cost the native return and C* the
-analytic minimum cost (below), and r'_t = 0 before, so every reward-to-go
-Q(t) = Σ_{t'≥t} r'_{t'} equals the transformed return. This is the paper's
-stated transformation for the swing-up ("the complete return … transformed by
-an exp(·)"), applied in the cost's natural unit so that its temperature does
-not depend on the arbitrary c's; it is strictly increasing in R and > 0.
+``r'_{T-1} = exp((R − R0) / C*)`` with R = −cost the native return, R0 the
+return of θ0 and C* the analytic minimum cost (below), and r'_t = 0 before, so
+every reward-to-go Q(t) = Σ_{t'≥t} r'_{t'} equals the transformed return. This
+is the paper's stated transformation for the swing-up ("the complete return …
+transformed by an exp(·)"), in the cost's natural unit C* so that its
+temperature does not depend on the arbitrary c's, and shifted by the constant
+R0 so that θ0 gets 1: without the shift θ0 would get e^(−85) on the reach task,
+below the 1e-10 that PoWER's and RWR's denominators add, and nothing would
+move. Being exp of an affine function of R with positive slope it is > 0 and
+strictly increasing; a constant shift only rescales all weights alike.
 
 Optimum: the cost is quadratic in the accelerations and the DMP's integrator is
 linear, so the minimum over *all* acceleration sequences is a linear
@@ -185,6 +189,7 @@ class QuadraticDMPTask(EpisodicTask):
             raise ValueError("a cost term falls outside the steps 0..H-1")
         self._best_any, self._best_traj = self._solve_any_acceleration()
         self._best_dmp, self._best_theta = self._solve_dmp()
+        self._initial_return = self.noise_free_return(self.initial_params())
 
     # -- the task definition -------------------------------------------------
     def cost_terms(self, horizon: int) -> list[CostTerm]:
@@ -229,9 +234,9 @@ class QuadraticDMPTask(EpisodicTask):
         return float(self._rewards_of(self.affine(theta)).sum())
 
     def positive_rewards(self, rewards: np.ndarray) -> np.ndarray:
-        """exp(R / C*) at the last step, 0 before (see the module docstring)."""
+        """exp((R − R0) / C*) at the last step, 0 before (see the module docstring)."""
         out = np.zeros_like(np.asarray(rewards, dtype=float))
-        out[-1] = np.exp(float(np.sum(rewards)) / abs(self._best_any))
+        out[-1] = np.exp((float(np.sum(rewards)) - self._initial_return) / abs(self._best_any))
         return out
 
     def optimum(self) -> float:
