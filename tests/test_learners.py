@@ -22,7 +22,7 @@ FEATURES = _psi / _psi.sum(axis=1, keepdims=True)
 SCALE = np.array([1.0, 0.5])
 STRUCTURE = PolicyStructure(n_params=N_DIMS * N_BASIS, n_dims=N_DIMS, features=FEATURES,
                             feature_scale=SCALE)
-THETA_STAR = np.array([0.8, -0.5, 0.3, 1.0, 0.6, -0.4])
+THETA_STAR = 2 * np.array([0.8, -0.5, 0.3, 1.0, 0.6, -0.4])
 
 
 def actions(params, eps_t=None, noise=None):
@@ -176,9 +176,9 @@ def test_power_bad_hyper_parameters_are_named(kwargs, name):
 #: Hyper-parameters tuned by hand for the task above (as the papers tuned theirs per method).
 TASK_HYPER = {
     "power": dict(sigma=0.3),
-    "fdg": dict(perturbation=0.05, step_size=0.5),
-    "vpg": dict(sigma=0.3, batch_size=20, step_size=0.02),
-    "enac": dict(sigma=0.3, batch_size=20, step_size=0.5),
+    "fdg": dict(perturbation=0.05, step_size=0.3),
+    "vpg": dict(sigma=0.3, batch_size=20, step_size=1.0),
+    "enac": dict(sigma=0.3, batch_size=20, step_size=30.0),
     "rwr": dict(sigma=0.3),
     "pibb": dict(sigma=0.3, batch_size=10),
     "cmaes": dict(sigma=0.3),
@@ -199,7 +199,7 @@ def test_each_learner_improves_the_quadratic_task(name):
     before = mean_return(theta0)
     run(learner, BUDGET)
     after = mean_return(learner.mean)
-    # from ≈0.35 to near the optimum 1: the error in θ must shrink a lot
+    # from ≈0.51 towards the optimum 1: the error in θ must at least halve
     assert after > before + 0.5 * (1 - before), (before, after)
     assert np.linalg.norm(learner.mean - THETA_STAR) < 0.5 * np.linalg.norm(theta0 - THETA_STAR)
 
@@ -221,3 +221,170 @@ def test_state_dict_round_trip_continues_identically(name):
         a.tell(sa, task_rewards(sa))
         b.tell(sb, task_rewards(sb))
     np.testing.assert_array_equal(a.mean, b.mean)
+
+
+# ----------------------------------------------------------------------------- baselines by hand
+# Tiny policy: 1 dimension, 2 basis functions, 2 steps, amplitude scale 1.
+PHI_2 = np.array([[0.9, 0.1], [0.3, 0.7]])
+TINY = PolicyStructure(n_params=2, n_dims=1, features=PHI_2)
+TINY_REWARDS = [np.array([0.2, 0.6]), np.array([0.9, 0.1]), np.array([0.4, 0.2])]   # R 0.4, 0.5, 0.3
+
+
+def run_batch(name, rewards, **hyper):
+    learner = make_learner(name, np.zeros(2), TINY, seed=4, step_size=1.0, **hyper)
+    samples = [learner.ask() for _ in rewards]
+    for s, r in zip(samples, rewards):
+        learner.tell(s, r)
+    return learner, samples
+
+
+def scores_by_hand(noise, sigma):
+    """ψ_k,i = φ_k,i ε_k / σ² for each step k (T, 2)."""
+    return np.array([[PHI_2[k, i] * noise[k, 0] / sigma**2 for i in range(2)] for k in range(2)])
+
+
+def test_fdg_recovers_a_linear_return_exactly():
+    learner = make_learner("fdg", np.array([1.0, -1.0]), seed=0, perturbation=0.1, step_size=0.5)
+    assert learner.batch_size == 3                               # n + 1
+    samples = [learner.ask() for _ in range(3)]
+    for s in samples:
+        d = s.params - np.array([1.0, -1.0])
+        learner.tell(s, np.array([2.0 * d[0] - 3.0 * d[1] + 0.5]))   # J = gᵀΔθ + J_ref
+    np.testing.assert_allclose(learner.last_gradient, [2.0, -3.0], rtol=1e-6)
+    np.testing.assert_allclose(learner.mean, [1.0 + 0.5 * 2.0, -1.0 - 0.5 * 3.0], rtol=1e-6)
+
+
+def test_vpg_reinforce_optimal_baseline_by_hand():
+    sigma = 0.5
+    learner, samples = run_batch("vpg", TINY_REWARDS, sigma=sigma, batch_size=3, estimator="reinforce")
+    sums = [scores_by_hand(s.noise, sigma).sum(axis=0) for s in samples]
+    returns = [r.mean() for r in TINY_REWARDS]
+    g = np.zeros(2)
+    for h in range(2):
+        b = sum(s[h] ** 2 * R for s, R in zip(sums, returns)) / sum(s[h] ** 2 for s in sums)
+        g[h] = sum(s[h] * (R - b) for s, R in zip(sums, returns)) / 3
+    np.testing.assert_allclose(learner.mean, g, rtol=1e-10)
+
+
+def test_vpg_gpomdp_time_variant_baseline_by_hand():
+    sigma = 0.5
+    learner, samples = run_batch("vpg", TINY_REWARDS, sigma=sigma, batch_size=3, estimator="gpomdp")
+    psi = [scores_by_hand(s.noise, sigma) for s in samples]
+    g = np.zeros(2)
+    for h in range(2):
+        for l in range(2):
+            cum = [p[: l + 1, h].sum() for p in psi]
+            ar = [r[l] / 2 for r in TINY_REWARDS]              # a_l = 1/T
+            b = sum(c**2 * x for c, x in zip(cum, ar)) / sum(c**2 for c in cum)
+            g[h] += sum(c * (x - b) for c, x in zip(cum, ar)) / 3
+    np.testing.assert_allclose(learner.mean, g, rtol=1e-10)
+
+
+def test_enac_constant_baseline_regression_equals_the_closed_form():
+    sigma = 0.5
+    learner, samples = run_batch("enac", TINY_REWARDS, sigma=sigma, batch_size=3)
+    sums = np.array([scores_by_hand(s.noise, sigma).sum(axis=0) for s in samples])
+    R = np.array([r.mean() for r in TINY_REWARDS])
+    # Table 5 via the matrix inversion lemma, with sums over the M = 3 rollouts
+    F, g, phi, r_sum, M = sums.T @ sums, sums.T @ R, sums.sum(0), R.sum(), 3
+    Q = (1 + phi @ np.linalg.solve(M * F - np.outer(phi, phi), phi)) / M
+    b = Q * (r_sum - phi @ np.linalg.solve(F, g))
+    w = np.linalg.solve(F, g - phi * b)
+    np.testing.assert_allclose(learner.mean, w, rtol=1e-8)
+
+
+def test_enac_time_variant_baseline_by_hand():
+    sigma = 0.5
+    rewards = TINY_REWARDS + [np.array([0.3, 0.8]), np.array([0.5, 0.05])]
+    learner, samples = run_batch("enac", rewards, sigma=sigma, batch_size=5, baseline="time")
+    psi = [scores_by_hand(s.noise, sigma) for s in samples]
+    F, g = np.zeros((2, 2)), np.zeros(2)
+    Phi, r_bar = np.zeros((2, 2)), np.zeros(2)
+    for p, r in zip(psi, rewards):
+        for k in range(2):
+            cum = p[: k + 1].sum(axis=0)
+            F += np.outer(cum, p[k])
+            g += cum * r[k] / 2
+            Phi[:, k] += cum
+            r_bar[k] += r[k] / 2
+    M = len(rewards)
+    Q = (np.eye(2) + Phi.T @ np.linalg.inv(M * F - Phi @ Phi.T) @ Phi) / M
+    b = Q @ (r_bar - Phi.T @ np.linalg.inv(F) @ g)
+    w = np.linalg.inv(F) @ (g - Phi @ b)
+    np.testing.assert_allclose(learner.mean, w, rtol=1e-8)
+    # and (w, b) solve the normal equations F w + Φ b = g, Φᵀ w + M b = r̄
+    np.testing.assert_allclose(F @ w + Phi @ b, g, atol=1e-10)
+    np.testing.assert_allclose(Phi.T @ w + M * b, r_bar, atol=1e-10)
+
+
+def test_rwr_is_return_weighted_least_squares_of_the_realised_actions():
+    learner = make_learner("rwr", np.array([0.5, -0.5]), TINY, seed=2, sigma=0.3, n_best=2)
+    samples, rewards = [], TINY_REWARDS
+    for r in rewards:
+        s = learner.ask()
+        samples.append(s)
+        learner.tell(s, r)
+    # the regression uses the two best by return: rollouts 1 (R 0.5) and 0 (R 0.4)
+    returns = [r.mean() for r in rewards]
+    best = sorted(range(3), key=lambda j: -returns[j])[:2]
+    A, c = np.zeros((2, 2)), np.zeros(2)
+    for j in best:
+        for t in range(2):
+            a = PHI_2[t] @ samples[j].params + samples[j].noise[t, 0]
+            A += returns[j] * np.outer(PHI_2[t], PHI_2[t])
+            c += returns[j] * PHI_2[t] * a
+    np.testing.assert_allclose(learner.mean, np.linalg.solve(A, c), rtol=1e-8)
+
+
+def test_rwr_rejects_negative_rewards():
+    learner = make_learner("rwr", np.zeros(2), TINY, sigma=0.3)
+    with pytest.raises(LearningError, match=r"rewards\[1\] = -0.1"):
+        learner.tell(learner.ask(), np.array([0.5, -0.1]))
+
+
+def test_pibb_weights_by_hand():
+    learner = make_learner("pibb", np.zeros(2), seed=0, sigma=1.0, batch_size=3)
+    samples = [learner.ask() for _ in range(3)]
+    returns = [0.2, 0.9, 0.5]
+    for s, R in zip(samples, returns):
+        learner.tell(s, np.array([R]))
+    p = np.exp([10 * (R - 0.9) / (0.9 - 0.2) for R in returns])
+    p /= p.sum()
+    np.testing.assert_allclose(learner.mean, sum(pk * s.params for pk, s in zip(p, samples)), rtol=1e-12)
+
+
+def test_cmaes_matches_pycma_driven_directly():
+    import cma
+
+    from wamctl.learners.cmaes import _Randn
+
+    x0, seed = np.array([0.5, -0.2, 0.1]), 11
+    learner = make_learner("cmaes", x0, seed=seed, sigma=0.3)
+    rng = np.random.default_rng(seed)
+    es = cma.CMAEvolutionStrategy(x0, 0.3, {"verbose": -9, "verb_log": 0, "verb_disp": 0,
+                                            "seed": int(rng.integers(1, 2**31 - 1)), "randn": _Randn(rng)})
+
+    def fitness(x):            # pycma minimises -R
+        return -float(np.exp(-np.sum((x - 1.0) ** 2)))
+
+    for _ in range(5):
+        xs = es.ask()
+        es.tell(xs, [fitness(x) for x in xs])
+        for _ in range(learner.batch_size):
+            s = learner.ask()
+            learner.tell(s, np.array([-fitness(s.params)]))
+    np.testing.assert_array_equal(learner.mean, es.mean)
+
+
+def test_batch_learners_hand_out_one_generation_at_a_time():
+    learner = make_learner("pibb", np.zeros(2), seed=0, sigma=1.0, batch_size=2)
+    a, b = learner.ask(), learner.ask()
+    with pytest.raises(LearningError, match="tell"):
+        learner.ask()
+    learner.tell(a, np.array([1.0]))
+    with pytest.raises(LearningError, match="already told"):
+        learner.tell(a, np.array([1.0]))
+    learner.tell(b, np.array([0.5]))
+    assert learner.generation == 1
+    with pytest.raises(LearningError, match="generation"):
+        learner.tell(a, np.array([1.0]))

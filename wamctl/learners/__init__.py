@@ -24,24 +24,16 @@ import numpy as np
 from .base import Learner, PolicyStructure, Sample
 from .power import PoWER
 
-LEARNERS: dict[str, type[Learner]] = {"power": PoWER}
+from .cmaes import CMAES
+from .enac import ENAC
+from .fdg import FDG
+from .pibb import PIBB
+from .rwr import RWR
+from .vpg import VPG
 
-
-def _register_optional() -> None:
-    # The baselines are imported here so that this package stays importable while any
-    # single module is being worked on; each is a plain module in this package.
-    import importlib
-    for name, (module, cls) in {"fdg": ("fdg", "FDG"), "vpg": ("vpg", "VPG"), "enac": ("enac", "ENAC"),
-                                "rwr": ("rwr", "RWR"), "pibb": ("pibb", "PIBB"),
-                                "cmaes": ("cmaes", "CMAES")}.items():
-        try:
-            LEARNERS[name] = getattr(importlib.import_module(f"{__name__}.{module}"), cls)
-        except ModuleNotFoundError as err:
-            if err.name != f"{__name__}.{module}":
-                raise
-
-
-_register_optional()
+#: Learners by the name ``make_learner`` and the CLI use.
+LEARNERS: dict[str, type[Learner]] = {"power": PoWER, "fdg": FDG, "vpg": VPG, "enac": ENAC,
+                                      "rwr": RWR, "pibb": PIBB, "cmaes": CMAES}
 
 
 def hyper_parameters(name: str) -> dict[str, Any]:
@@ -78,4 +70,5 @@ def make_learner(name: str, theta0: np.ndarray, structure: PolicyStructure | Non
     return cls(theta0, structure, seed, **hyper)
 
 
-__all__ = ["LEARNERS", "Learner", "PolicyStructure", "Sample", "make_learner", "hyper_parameters", "PoWER"]
+__all__ = ["LEARNERS", "Learner", "PolicyStructure", "Sample", "make_learner", "hyper_parameters",
+           "PoWER", "FDG", "VPG", "ENAC", "RWR", "PIBB", "CMAES"]

@@ -36,14 +36,14 @@ def check_rewards(rewards: Any, sample: Sample, learner: str, *, positive: bool 
                             f"features have {n_steps} steps")
     bad = np.flatnonzero(~np.isfinite(r))
     if bad.size:
-        raise LearningError(f"{learner}: rewards[{bad[0]}] = {r[bad[0]]} of rollout {sample.index} is not finite")
+        raise LearningError(f"{learner}: rewards[{bad[0]}] = {float(r[bad[0]])} of rollout {sample.index} is not finite")
     if positive:
         neg = np.flatnonzero(r < 0)
         if neg.size:
             k = int(neg[0])
             raise LearningError(
                 f"{learner} needs rewards >= 0 (the return-weighted path distribution must be an "
-                f"improper probability): rewards[{k}] = {r[k]!r} at step {k} of rollout {sample.index}; "
+                f"improper probability): rewards[{k}] = {float(r[k])!r} at step {k} of rollout {sample.index}; "
                 f"transform the reward, e.g. r = exp(-cost)")
     return r
 
