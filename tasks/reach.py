@@ -170,7 +170,7 @@ class QuadraticDMPTask(EpisodicTask):
     """
 
     is_reaching: ClassVar[bool] = True
-    default_rollouts: ClassVar[int] = 1000
+    default_rollouts: ClassVar[int] = 2000
 
     def __init__(self, duration: float = DURATION, dt: float = DT, n_basis: int = N_BASIS) -> None:
         self.dmp = DMP(1, n_basis=n_basis, duration=duration, dt=dt, y0=[START], goal=[GOAL])

@@ -159,7 +159,7 @@ class SwingUpTask(EpisodicTask):
 
     name: ClassVar[str] = "swingup"
     is_reaching: ClassVar[bool] = False
-    default_rollouts: ClassVar[int] = 400
+    default_rollouts: ClassVar[int] = 500
 
     def __init__(self, torque_limit: float = TORQUE_LIMIT) -> None:
         if not 0 < torque_limit:

@@ -4,7 +4,8 @@
 Kober & Peters (2008, §3.2): "All open parameters were manually optimized for each
 algorithm in order to maximize the performance while not destabilizing the
 convergence of the learning process." This script does that reproducibly: for
-each task and method it runs every point of a small grid (:data:`GRIDS`) for
+each task and method it runs every point of a small grid (:func:`grid_for`, then
+the best point's neighbours, :func:`refine`) for
 ``--runs`` learning runs with a shorter budget (:data:`TUNE_BUDGET`) and seeds
 disjoint from the benchmark's, scores it, and stores the grid, every score and
 the chosen point. ``EpisodicTask.default_hyper`` reads the chosen points.
@@ -48,77 +49,88 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from tasks import TUNING_FILE, load_task  # noqa: E402
+from wamctl.errors import LearningError  # noqa: E402
 from wamctl.experiment import RunSpec, eval_points, run_learning  # noqa: E402
 from wamctl.learners import LEARNERS, hyper_parameters  # noqa: E402
 
 #: Tasks tuned by default (ballcup tunes itself: one learning run there costs minutes).
 DEFAULT_TASKS = ("reach", "viapoint", "swingup", "kober1d")
 #: Rollouts per tuning run (shorter than the benchmark's budgets).
-TUNE_BUDGET = {"reach": 400, "viapoint": 400, "swingup": 200, "kober1d": 400}
+TUNE_BUDGET = {"reach": 1000, "viapoint": 1000, "swingup": 300, "kober1d": 500}
 #: Root seed of the tuning runs (the benchmark uses --seed 0 by default).
 TUNE_SEED = 20_081_208
-#: One unit of exploration in θ's units per task (grids multiply it).
+#: One unit of parameter-space exploration per task, in θ's units (DMP weights; the
+#: swing-up's last parameter is its goal, in rad). Grids multiply it.
 EXPLORATION_UNIT: dict[str, Callable[[int], list[float]]] = {
     "reach": lambda n: [100.0] * n,
     "viapoint": lambda n: [300.0] * n,
     "kober1d": lambda n: [math.sqrt(4000.0)] * n,  # Kober's σ² = 4000
-    # nine DMP weights, then the goal in rad
     "swingup": lambda n: [300.0] * (n - 1) + [0.3],
 }
+#: Half-decade grids of exploration multipliers, decade grids of step sizes.
+SIGMA_FACTORS = (0.03, 0.1, 0.3, 1.0, 3.0)
+ACTION_NOISE_FACTORS = (0.001, 0.01, 0.1, 1.0)  # white noise per step on the forcing term
+STEP_SIZES = tuple(10.0 ** k for k in range(-3, 9))  # Kober: FD 1e5, eNAC 1e8
+#: Stage 2 refines the best stage-1 point by these factors on its refined key.
+REFINE = {"step_size": (10 ** -0.5, 10 ** 0.5), "sigma": (10 ** -0.25, 10 ** 0.25)}
 
 Grid = list[dict[str, Any]]
 
 
 def _scaled(unit: list[float], k: float) -> float | list[float]:
     """k × the unit: a scalar when the unit is uniform (the learners broadcast it)."""
-    values = [round(k * u, 6) for u in unit]
+    values = [float(f"{k * u:.6g}") for u in unit]
     return values[0] if len(set(values)) == 1 else values
 
 
-def _grid_power(unit: list[float]) -> Grid:
-    return [{"sigma": _scaled(unit, k)} for k in (0.1, 0.3, 1.0, 3.0)]
+def grid_for(method: str, unit: list[float]) -> Grid:
+    """Stage-1 grid of ``method`` for a task whose exploration unit is ``unit``.
+
+    Parameter-space explorers (PoWER, PI^BB, CMA-ES) get σ = k·unit; action-noise
+    learners (VPG, eNAC, RWR) explore one scalar σ per step on the forcing term, in
+    units of the weights' unit; FDG perturbs all parameters by U(−δ, δ).
+    """
+    weight_unit = unit[0]
+    if method in ("power", "pibb"):
+        return [{"sigma": _scaled(unit, k)} for k in SIGMA_FACTORS]
+    if method == "cmaes":
+        uniform = len(set(unit)) == 1
+        return [{"sigma": float(f"{k * weight_unit:.6g}")}
+                | ({} if uniform else {"options": {"CMA_stds": [u / weight_unit for u in unit]}})
+                for k in SIGMA_FACTORS]
+    if method == "rwr":
+        return [{"sigma": float(f"{k * weight_unit:.6g}")} for k in (0.01, 0.03) + SIGMA_FACTORS]
+    if method in ("vpg", "enac"):
+        return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a}
+                for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
+    if method == "fdg":
+        return [{"perturbation": float(f"{k * weight_unit:.6g}"), "step_size": a}
+                for k in (0.001, 0.01, 0.1) for a in STEP_SIZES]
+    raise KeyError(method)
 
 
-def _grid_rwr(unit: list[float]) -> Grid:
-    return [{"sigma": _scaled(unit, k)} for k in (0.1, 0.3, 1.0, 3.0)]
+def refine(point: dict[str, Any]) -> Grid:
+    """Stage-2 neighbours of the best stage-1 point (step size if it has one, else σ)."""
+    key = "step_size" if "step_size" in point else "sigma"
+    out = []
+    for factor in REFINE[key]:
+        value = point[key]
+        scaled = [float(f"{factor * v:.6g}") for v in value] if isinstance(value, list) \
+            else float(f"{factor * value:.6g}")
+        out.append(point | {key: scaled})
+    return out
 
 
-def _grid_pibb(unit: list[float]) -> Grid:
-    return [{"sigma": _scaled(unit, k)} for k in (0.1, 0.3, 1.0, 3.0)]
-
-
-def _grid_cmaes(unit: list[float]) -> Grid:
-    return [{"sigma": _scaled(unit, k)} for k in (0.1, 0.3, 1.0, 3.0)]
-
-
-def _grid_gradient(unit: list[float]) -> Grid:
-    return [{"sigma": _scaled(unit, k), "alpha": a} for k in (0.1, 0.3, 1.0) for a in (0.01, 0.1, 1.0)]
-
-
-#: Grid builders per method; only keys the learner actually has are used.
-GRIDS: dict[str, Callable[[list[float]], Grid]] = {
-    "power": _grid_power, "rwr": _grid_rwr, "pibb": _grid_pibb, "cmaes": _grid_cmaes,
-    "fdg": _grid_gradient, "vpg": _grid_gradient, "enac": _grid_gradient,
-}
-
-
-def grid_for(task: str, method: str) -> Grid:
-    """The grid of ``method`` on ``task``, restricted to the learner's hyper-parameters."""
-    n = load_task(task).initial_params().size
-    known = hyper_parameters(method)
-    points = []
-    for point in GRIDS[method](EXPLORATION_UNIT[task](n)):
-        kept = {k: v for k, v in point.items() if k in known}
-        if kept not in points:
-            points.append(kept)
-    return points
+#: Methods this script can tune.
+METHODS = ("power", "enac", "vpg", "fdg", "rwr", "pibb", "cmaes")
 
 
 def _safe_run(spec: RunSpec) -> tuple[list[float] | None, str | None]:
-    try:
-        curve = run_learning(spec).curve
-    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
-        return None, f"{type(err).__name__}: {err}"
+    with np.errstate(all="ignore"):  # a diverging step size overflows; that is its score
+        try:
+            curve = run_learning(spec).curve
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, LearningError) as err:
+            return None, f"{type(err).__name__}: {err}"[:200]
     if not np.all(np.isfinite(curve)):
         return None, "non-finite return"
     return curve.tolist(), None
@@ -135,51 +147,63 @@ def score(curves: list[list[float]], reaching: bool) -> float:
     return float(np.mean(mean))
 
 
-def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[str, Any]:
+def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
+              pool: ProcessPoolExecutor) -> list[dict[str, Any]]:
+    """Score every (task, method, hyper) point over ``runs`` seeded runs; one row per point."""
     children = np.random.SeedSequence(TUNE_SEED).spawn(runs)
-    jobs: list[tuple[str, str, int, RunSpec]] = []
-    grids: dict[tuple[str, str], Grid] = {}
-    for task in tasks:
-        points = eval_points(TUNE_BUDGET[task])
-        for method in methods:
-            grids[task, method] = grid_for(task, method)
-            for g, hyper in enumerate(grids[task, method]):
-                for r in range(runs):
-                    jobs.append((task, method, g, RunSpec(task=task, method=method,
-                                                          hyper=tuple(sorted(hyper.items())),
-                                                          seed=children[r], rollouts=TUNE_BUDGET[task],
-                                                          eval_points=points, run_index=r)))
-    print(f"tuning: {len(jobs)} runs on {workers} workers", file=sys.stderr)
+    specs = [RunSpec(task=task, method=method, hyper=tuple(sorted(hyper.items())), seed=children[r],
+                     rollouts=TUNE_BUDGET[task], eval_points=eval_points(TUNE_BUDGET[task]), run_index=r)
+             for task, method, hyper in points for r in range(runs)]
+    outcomes = list(pool.map(_safe_run, specs, chunksize=2))
+    rows = []
+    for p, (task, method, hyper) in enumerate(points):
+        mine = outcomes[p * runs:(p + 1) * runs]
+        errors = [e for c, e in mine if e is not None]
+        curves = [c for c, e in mine if e is None]
+        value = -math.inf if errors else score(curves, load_task(task).is_reaching)
+        row: dict[str, Any] = {"hyper": hyper, "score": value if math.isfinite(value) else None,
+                               "final_mean": None if errors else float(np.mean([c[-1] for c in curves]))}
+        if errors:
+            row["error"] = errors[0]
+        rows.append(row)
+    return rows
+
+
+def _best(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    finite = [row for row in rows if row["score"] is not None]
+    return max(finite, key=lambda row: row["score"]) if finite else None
+
+
+def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[str, Any]:
+    """Two stages per (task, method): the grid, then the best point's neighbours."""
     start = time.perf_counter()
+    units = {t: EXPLORATION_UNIT[t](load_task(t).initial_params().size) for t in tasks}
+    pairs = [(t, m) for t in tasks for m in methods]
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        outcomes = list(pool.map(_safe_run, [job[3] for job in jobs], chunksize=4))
+        stage1 = {pair: [(*pair, h) for h in grid_for(pair[1], units[pair[0]])] for pair in pairs}
+        flat = [p for pair in pairs for p in stage1[pair]]
+        print(f"tuning stage 1: {len(flat)} points × {runs} runs on {workers} workers", file=sys.stderr)
+        rows1 = iter(_evaluate(flat, runs, pool))
+        results = {pair: [next(rows1) for _ in stage1[pair]] for pair in pairs}
+        stage2 = {pair: [(*pair, h) for h in refine(_best(results[pair])["hyper"])] if _best(results[pair])
+                  else [] for pair in pairs}
+        flat = [p for pair in pairs for p in stage2[pair]]
+        print(f"tuning stage 2: {len(flat)} points", file=sys.stderr)
+        rows2 = iter(_evaluate(flat, runs, pool))
+        for pair in pairs:
+            results[pair] += [next(rows2) | {"stage": 2} for _ in stage2[pair]]
     wall = time.perf_counter() - start
-    table: dict[str, Any] = {}
-    for task in tasks:
-        reaching = load_task(task).is_reaching
-        table[task] = {}
-        for method in methods:
-            rows = []
-            for g, hyper in enumerate(grids[task, method]):
-                mine = [o for job, o in zip(jobs, outcomes) if job[:3] == (task, method, g)]
-                errors = [e for c, e in mine if e is not None]
-                curves = [c for c, e in mine if e is None]
-                value = -math.inf if errors else score(curves, reaching)
-                row: dict[str, Any] = {"hyper": hyper, "score": value if math.isfinite(value) else None,
-                                       "final_mean": None if errors else float(np.mean([c[-1] for c in curves]))}
-                if errors:
-                    row["error"] = errors[0]
-                rows.append(row)
-            finite = [row for row in rows if row["score"] is not None]
-            best = max(finite, key=lambda row: row["score"]) if finite else None
-            table[task][method] = {"grid": rows, "chosen": best["hyper"] if best else {},
-                                   "chosen_score": best["score"] if best else None}
-            print(f"  {task:9s} {method:6s} chosen {best['hyper'] if best else None} "
-                  f"score {best['score'] if best else None}", file=sys.stderr)
+    table: dict[str, Any] = {t: {} for t in tasks}
+    for (task, method), rows in results.items():
+        best = _best(rows)
+        table[task][method] = {"grid": rows, "chosen": best["hyper"] if best else {},
+                               "chosen_score": best["score"] if best else None}
+        print(f"  {task:9s} {method:6s} score {best['score'] if best else None!s:>22} "
+              f"chosen {best['hyper'] if best else None}", file=sys.stderr)
     table["_meta"] = {t: {"runs": runs, "seed": TUNE_SEED, "budget": TUNE_BUDGET[t],
                           "score": "mean over eval points >= 1 of the mean curve; -log10(cost) if reaching",
-                          "exploration_unit": EXPLORATION_UNIT[t](load_task(t).initial_params().size),
-                          "methods": methods, "wall_s": round(wall, 1), "workers": workers}
+                          "exploration_unit": units[t], "methods": methods,
+                          "wall_s": round(wall, 1), "workers": workers}
                       for t in tasks}
     return table
 
@@ -187,7 +211,7 @@ def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
-    parser.add_argument("--methods", default=",".join(m for m in GRIDS if m in LEARNERS))
+    parser.add_argument("--methods", default=",".join(m for m in METHODS if m in LEARNERS))
     parser.add_argument("--runs", type=int, default=5)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", type=Path, default=TUNING_FILE)
@@ -198,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         if t not in TUNE_BUDGET:
             parser.error(f"argument --tasks: no tuning budget for task {t!r}")
     for m in methods:
-        if m not in LEARNERS or m not in GRIDS:
+        if m not in LEARNERS or m not in METHODS:
             parser.error(f"argument --methods: unknown method {m!r}")
     if args.runs < 1 or args.workers < 1:
         parser.error("argument --runs/--workers: must be >= 1")

@@ -214,8 +214,24 @@ def rollouts_to_fraction(x: Sequence[int], curve: Sequence[float], fraction: flo
     return int(x[int(reached[0])])
 
 
-def summarize_method(results: Iterable[RunResult]) -> dict[str, Any]:
-    """Mean, std and median curve over runs, finals, and the task summaries over runs."""
+def progress_measure(curve: Sequence[float], log_cost: bool) -> np.ndarray:
+    """The scale on which progress is judged: the return, or −log10(cost) for reaching tasks.
+
+    On the paper's log-log plots a unit is an order of magnitude, so "95 % of the
+    improvement" is measured in log cost there (cost ≤ 0 maps to +inf).
+    """
+    values = np.asarray(curve, dtype=float)
+    if not log_cost:
+        return values
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(values < 0, -np.log10(np.maximum(-values, 1e-300)), np.inf)
+
+
+def summarize_method(results: Iterable[RunResult], log_cost: bool = False) -> dict[str, Any]:
+    """Mean, std and median curve over runs, finals, and the task summaries over runs.
+
+    ``rollouts_to_95pct`` is judged on :func:`progress_measure` of the mean curve.
+    """
     results = list(results)
     curves = np.vstack([r.curve for r in results])
     x = results[0].spec.eval_points
@@ -226,7 +242,7 @@ def summarize_method(results: Iterable[RunResult]) -> dict[str, Any]:
         "median": np.median(curves, axis=0).tolist(),
         "final_mean": float(mean[-1]),
         "final_std": float(curves[:, -1].std()),
-        "rollouts_to_95pct": rollouts_to_fraction(x, mean),
+        "rollouts_to_95pct": rollouts_to_fraction(x, progress_measure(mean, log_cost)),
         "hyper": dict(results[0].spec.hyper),
         "cpu_s": float(sum(r.cpu_s for r in results)),
     }
@@ -244,4 +260,4 @@ def summarize_method(results: Iterable[RunResult]) -> dict[str, Any]:
 
 
 __all__ = ["DEFAULT_N_EVAL", "RunResult", "RunSpec", "eval_points", "make_specs", "run_learning",
-           "run_many", "rollouts_to_fraction", "summarize_method"]
+           "run_many", "progress_measure", "rollouts_to_fraction", "summarize_method"]

@@ -8,14 +8,18 @@ JSON object on stdout::
     {"bench": "learning", "task": "reach", "rollouts": [0, 1, 2, …, N],
      "methods": {"power": {"mean": […], "std": […], "median": […],
                            "final_mean", "final_std", "rollouts_to_95pct",
+                           "rollouts_to_target",
                            "hyper": {…}, "cpu_s", ["task_summary": {…}]}, …},
-     "reference_returns": {…}, "is_reaching": true, "runs": 20, "budget": N,
+     "reference_returns": {…}, "is_reaching": true, "target": {…}, "runs": 20, "budget": N,
      "seed": 0, "workers": 2, "scheduler": null, "wall_s": …, "cpu_s": …, "png": "…"}
 
 ``mean``/``std``/``median`` are over runs at each entry of ``rollouts``, in the
 task's units (:meth:`tasks.EpisodicTask.noise_free_return`; for reaching tasks
 the return is −cost). ``rollouts_to_95pct`` is the first evaluation point at
-which the mean curve has made 95 % of its improvement from θ0 to the end.
+which the mean curve has made 95 % of its own improvement from θ0 to the end;
+``rollouts_to_target`` the first at which it is 95 % of the way from θ0 to the
+best final mean of all methods (``target``). Both are judged in log cost for
+reaching tasks (a unit on the paper's log-log axes is an order of magnitude).
 
 The PNG (``--out``, default ``bench-out/``) shows mean ± std over runs; reaching
 tasks are drawn as cost = −return on log-log axes without the first 20
@@ -133,18 +137,39 @@ def run(args: argparse.Namespace) -> int:
         by_method[result.spec.method].append(result)
     report: dict[str, Any] = {
         "bench": "learning", "task": args.task, "rollouts": list(specs[0].eval_points),
-        "methods": {m: summarize_method(rs) for m, rs in by_method.items()},
+        "methods": {m: summarize_method(rs, log_cost=task.is_reaching) for m, rs in by_method.items()},
         "reference_returns": task.reference_returns(), "is_reaching": task.is_reaching,
         "runs": args.runs, "budget": rollouts, "seed": args.seed,
         "workers": None if args.scheduler else args.workers, "scheduler": args.scheduler,
         "wall_s": round(wall, 3), "cpu_s": round(sum(r.cpu_s for r in results), 3), "png": None,
     }
+    add_common_target(report)
     if args.plot:
         report["png"] = str(plot_curves(report, args.out / f"learning-{args.task}.png"))
     _print_table(console, report)
     json.dump(report, sys.stdout)
     sys.stdout.write("\n")
     return 0
+
+
+def add_common_target(report: dict[str, Any], fraction: float = 0.95) -> None:
+    """Add ``target`` and per method ``rollouts_to_target``: when the mean curve first gets
+    ``fraction`` of the way (in log cost for reaching tasks) from θ0 to the best final mean
+    of all methods; ``None`` if it never does. This compares methods on one level."""
+    import numpy as np
+
+    from ..experiment import progress_measure
+
+    log_cost = bool(report["is_reaching"])
+    methods = report["methods"]
+    start = float(progress_measure([next(iter(methods.values()))["mean"][0]], log_cost)[0])
+    best = max(float(progress_measure([m["final_mean"]], log_cost)[0]) for m in methods.values())
+    level = start + fraction * (best - start)
+    report["target"] = {"fraction": fraction, "measure": "-log10(cost)" if log_cost else "return",
+                        "level": level}
+    for m in methods.values():
+        reached = np.nonzero(progress_measure(m["mean"], log_cost) >= level)[0]
+        m["rollouts_to_target"] = int(report["rollouts"][reached[0]]) if reached.size else None
 
 
 def _print_table(console: Any, report: dict[str, Any]) -> None:
@@ -157,10 +182,11 @@ def _print_table(console: Any, report: dict[str, Any]) -> None:
     table.add_column("initial cost" if sign < 0 else "initial", justify="right")
     table.add_column("final cost" if sign < 0 else "final", justify="right")
     table.add_column("± std", justify="right")
-    table.add_column("95 % at", justify="right")
+    table.add_column("own 95 % at", justify="right")
+    table.add_column("target at", justify="right")
     for name, m in report["methods"].items():
         table.add_row(name, f"{sign * m['mean'][0]:.5g}", f"{sign * m['final_mean']:.5g}",
-                      f"{m['final_std']:.3g}", str(m["rollouts_to_95pct"]))
+                      f"{m['final_std']:.3g}", str(m["rollouts_to_95pct"]), str(m.get("rollouts_to_target")))
     console.print(table)
 
 
