@@ -6,7 +6,7 @@ algorithm in order to maximize the performance while not destabilizing the
 convergence of the learning process." This script does that reproducibly: for
 each task and method it runs every point of a small grid (:func:`grid_for`, then
 the best point's neighbours, :func:`refine`) for
-``--runs`` learning runs with a shorter budget (:data:`TUNE_BUDGET`) and seeds
+``--runs`` learning runs with the benchmark's budget (:data:`TUNE_BUDGET`) and seeds
 disjoint from the benchmark's, scores it, and stores the grid, every score and
 the chosen point. ``EpisodicTask.default_hyper`` reads the chosen points.
 
@@ -17,8 +17,9 @@ level count:
 * reaching tasks: mean of −log10(cost) (the paper's log-log view);
 * other tasks: mean of the return.
 
-A run that fails (a diverging step size drives θ to inf/NaN) scores −inf and
-the error is recorded: such a point "destabilises the convergence".
+A point scores −inf (and the reason is recorded) if any of its runs fails (a
+diverging step size drives θ to inf/NaN) or ends with a lower return than θ0:
+such a point "destabilises the convergence".
 
 Exploration magnitudes are grid multipliers of a per-task unit
 (:data:`EXPLORATION_UNIT`, in the units of θ: DMP weights, and rad for the
@@ -55,8 +56,9 @@ from wamctl.learners import LEARNERS, hyper_parameters  # noqa: E402
 
 #: Tasks tuned by default (ballcup tunes itself: one learning run there costs minutes).
 DEFAULT_TASKS = ("reach", "viapoint", "swingup", "kober1d")
-#: Rollouts per tuning run (shorter than the benchmark's budgets).
-TUNE_BUDGET = {"reach": 1000, "viapoint": 1000, "swingup": 300, "kober1d": 500}
+#: Rollouts per tuning run: the benchmark's own budgets. (Half budgets chose eNAC and
+#: FDG step sizes that were stable for 1000 rollouts and diverged in some runs by 2000.)
+TUNE_BUDGET = {"reach": 2000, "viapoint": 2000, "swingup": 500, "kober1d": 1000}
 #: Root seed of the tuning runs (the benchmark uses --seed 0 by default).
 TUNE_SEED = 20_081_208
 #: One unit of parameter-space exploration per task, in θ's units (DMP weights; the
@@ -71,6 +73,8 @@ EXPLORATION_UNIT: dict[str, Callable[[int], list[float]]] = {
 SIGMA_FACTORS = (0.03, 0.1, 0.3, 1.0, 3.0)
 ACTION_NOISE_FACTORS = (0.001, 0.01, 0.1, 1.0)  # white noise per step on the forcing term
 STEP_SIZES = tuple(10.0 ** k for k in range(-3, 9))  # Kober: FD 1e5, eNAC 1e8
+#: A run "ends below θ0" if its final return is lower by more than this fraction of |R(θ0)|.
+STABILITY_TOLERANCE = 1e-3
 #: Stage 2 refines the best stage-1 point by these factors on its refined key.
 REFINE = {"step_size": (10 ** -0.5, 10 ** 0.5), "sigma": (10 ** -0.25, 10 ** 0.25)}
 
@@ -160,6 +164,10 @@ def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
         mine = outcomes[p * runs:(p + 1) * runs]
         errors = [e for c, e in mine if e is not None]
         curves = [c for c, e in mine if e is None]
+        if not errors:
+            worse = [c for c in curves if c[-1] < c[0] - STABILITY_TOLERANCE * abs(c[0])]
+            if worse:  # a run that ends below θ0's return: the step "destabilises the convergence"
+                errors = [f"unstable: {len(worse)} of {runs} runs ended below the initial return"]
         value = -math.inf if errors else score(curves, load_task(task).is_reaching)
         row: dict[str, Any] = {"hyper": hyper, "score": value if math.isfinite(value) else None,
                                "final_mean": None if errors else float(np.mean([c[-1] for c in curves]))}
