@@ -120,3 +120,24 @@ def test_specs_share_seeds_across_methods_not_runs():
     seeds = [tuple(s.seed.generate_state(2)) for s in specs]
     assert seeds[0] == seeds[2] and seeds[1] == seeds[3] and seeds[0] != seeds[1]
     assert isinstance(specs[0], RunSpec) and specs[0].eval_points[-1] == 5
+
+
+@pytest.mark.parametrize("task", ["reach", "swingup"])
+def test_every_tuning_grid_point_builds_its_learner(task):
+    import importlib.util
+    from pathlib import Path
+
+    from tasks import load_task
+    from wamctl.learners import make_learner
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "tune_learning.py"
+    spec = importlib.util.spec_from_file_location("tune_learning", path)
+    tune = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tune)
+    t = load_task(task)
+    unit = tune.EXPLORATION_UNIT[task](t.initial_params().size)
+    for method in tune.METHODS:
+        grid = tune.grid_for(method, unit)
+        assert len(grid) >= 4
+        for hyper in grid + tune.refine(grid[0]):
+            make_learner(method, t.initial_params(), structure=t.structure(), seed=0, **hyper)

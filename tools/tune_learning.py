@@ -19,7 +19,8 @@ level count:
 
 A point scores −inf (and the reason is recorded) if any of its runs fails (a
 diverging step size drives θ to inf/NaN) or ends with a lower return than θ0:
-such a point "destabilises the convergence".
+such a point "destabilises the convergence". The best point must then also
+survive :data:`CHECK_RUNS` fresh runs, else the next best is checked.
 
 Exploration magnitudes are grid multipliers of a per-task unit
 (:data:`EXPLORATION_UNIT`, in the units of θ: DMP weights, and rad for the
@@ -75,6 +76,9 @@ ACTION_NOISE_FACTORS = (0.001, 0.01, 0.1, 1.0)  # white noise per step on the fo
 STEP_SIZES = tuple(10.0 ** k for k in range(-3, 9))  # Kober: FD 1e5, eNAC 1e8
 #: A run "ends below θ0" if its final return is lower by more than this fraction of |R(θ0)|.
 STABILITY_TOLERANCE = 1e-3
+#: Stage 3: fresh runs that the chosen point must survive, and how many fall-backs to try.
+CHECK_RUNS = 20
+CHECK_TRIES = 10
 #: Stage 2 refines the best stage-1 point by these factors on its refined key.
 REFINE = {"step_size": (10 ** -0.5, 10 ** 0.5), "sigma": (10 ** -0.25, 10 ** 0.25)}
 
@@ -104,8 +108,14 @@ def grid_for(method: str, unit: list[float]) -> Grid:
                 for k in SIGMA_FACTORS]
     if method == "rwr":
         return [{"sigma": float(f"{k * weight_unit:.6g}")} for k in (0.01, 0.03) + SIGMA_FACTORS]
-    if method in ("vpg", "enac"):
+    if method == "vpg":
         return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a}
+                for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
+    if method == "enac":
+        # 2n rollouts per update as Kober's eNAC sample: with the minimal n + 1 the
+        # regression is exactly determined and an occasional near-singular batch
+        # throws θ far off for any step size (1 of 20 reach runs at every α).
+        return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a, "batch_size": 2 * len(unit)}
                 for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
     if method == "fdg":
         return [{"perturbation": float(f"{k * weight_unit:.6g}"), "step_size": a}
@@ -152,9 +162,9 @@ def score(curves: list[list[float]], reaching: bool) -> float:
 
 
 def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
-              pool: ProcessPoolExecutor) -> list[dict[str, Any]]:
+              pool: ProcessPoolExecutor, seed: int = TUNE_SEED) -> list[dict[str, Any]]:
     """Score every (task, method, hyper) point over ``runs`` seeded runs; one row per point."""
-    children = np.random.SeedSequence(TUNE_SEED).spawn(runs)
+    children = np.random.SeedSequence(seed).spawn(runs)
     specs = [RunSpec(task=task, method=method, hyper=tuple(sorted(hyper.items())), seed=children[r],
                      rollouts=TUNE_BUDGET[task], eval_points=eval_points(TUNE_BUDGET[task]), run_index=r)
              for task, method, hyper in points for r in range(runs)]
@@ -182,8 +192,35 @@ def _best(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
     return max(finite, key=lambda row: row["score"]) if finite else None
 
 
+def _check_stability(results: dict[tuple[str, str], list[dict[str, Any]]],
+                     pool: ProcessPoolExecutor) -> dict[tuple[str, str], dict[str, Any] | None]:
+    """Stage 3: re-run each best point with :data:`CHECK_RUNS` fresh seeds; if one of them
+    fails or ends below θ0, mark the row and fall back to the next best, up to
+    :data:`CHECK_TRIES` times (rare divergences of a fixed step size hide in 5 runs).
+    If none survives, the best-scoring point is kept; its row's ``check`` says why."""
+    chosen: dict[tuple[str, str], dict[str, Any] | None] = {}
+    pending = {pair: sorted((r for r in rows if r["score"] is not None), key=lambda r: -r["score"])
+               for pair, rows in results.items()}
+    for _ in range(CHECK_TRIES):
+        todo = [pair for pair in pending if pair not in chosen and pending[pair]]
+        if not todo:
+            break
+        print(f"tuning stage 3: stability check of {len(todo)} points × {CHECK_RUNS} runs", file=sys.stderr)
+        checks = _evaluate([(*pair, pending[pair][0]["hyper"]) for pair in todo], CHECK_RUNS, pool,
+                           seed=TUNE_SEED + 1)
+        for pair, check in zip(todo, checks):
+            row = pending[pair].pop(0)
+            row["check"] = "stable" if check["score"] is not None else check.get("error", "unstable")
+            if check["score"] is not None:
+                chosen[pair] = row
+    for pair, rows in results.items():
+        if pair not in chosen:  # nothing survived: the best-scoring point, flagged by its "check"
+            chosen[pair] = _best(rows)
+    return chosen
+
+
 def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[str, Any]:
-    """Two stages per (task, method): the grid, then the best point's neighbours."""
+    """Three stages per (task, method): the grid, the best point's neighbours, a stability check."""
     start = time.perf_counter()
     units = {t: EXPLORATION_UNIT[t](load_task(t).initial_params().size) for t in tasks}
     pairs = [(t, m) for t in tasks for m in methods]
@@ -200,10 +237,11 @@ def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[
         rows2 = iter(_evaluate(flat, runs, pool))
         for pair in pairs:
             results[pair] += [next(rows2) | {"stage": 2} for _ in stage2[pair]]
+        chosen = _check_stability(results, pool)
     wall = time.perf_counter() - start
     table: dict[str, Any] = {t: {} for t in tasks}
     for (task, method), rows in results.items():
-        best = _best(rows)
+        best = chosen[task, method]
         table[task][method] = {"grid": rows, "chosen": best["hyper"] if best else {},
                                "chosen_score": best["score"] if best else None}
         print(f"  {task:9s} {method:6s} score {best['score'] if best else None!s:>22} "

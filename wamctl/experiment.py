@@ -243,6 +243,7 @@ def summarize_method(results: Iterable[RunResult], log_cost: bool = False) -> di
         "final_mean": float(mean[-1]),
         "final_std": float(curves[:, -1].std()),
         "rollouts_to_95pct": rollouts_to_fraction(x, progress_measure(mean, log_cost)),
+        "runs_below_start": int(np.sum(curves[:, -1] < curves[:, 0])),
         "hyper": dict(results[0].spec.hyper),
         "cpu_s": float(sum(r.cpu_s for r in results)),
     }

@@ -8,7 +8,7 @@ JSON object on stdout::
     {"bench": "learning", "task": "reach", "rollouts": [0, 1, 2, …, N],
      "methods": {"power": {"mean": […], "std": […], "median": […],
                            "final_mean", "final_std", "rollouts_to_95pct",
-                           "rollouts_to_target",
+                           "rollouts_to_target", "runs_below_start",
                            "hyper": {…}, "cpu_s", ["task_summary": {…}]}, …},
      "reference_returns": {…}, "is_reaching": true, "target": {…}, "runs": 20, "budget": N,
      "seed": 0, "workers": 2, "scheduler": null, "wall_s": …, "cpu_s": …, "png": "…"}
