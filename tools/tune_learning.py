@@ -94,13 +94,18 @@ def _scaled(unit: list[float], k: float) -> float | list[float]:
 def grid_for(method: str, unit: list[float]) -> Grid:
     """Stage-1 grid of ``method`` for a task whose exploration unit is ``unit``.
 
-    Parameter-space explorers (PoWER, PI^BB, CMA-ES) get σ = k·unit; action-noise
+    Parameter-space explorers (PoWER, PI^BB, CMA-ES) get σ = k·unit, PoWER and PI^BB
+    with and without their own exploration adaptation; action-noise
     learners (VPG, eNAC, RWR) explore one scalar σ per step on the forcing term, in
     units of the weights' unit; FDG perturbs all parameters by U(−δ, δ).
     """
     weight_unit = unit[0]
-    if method in ("power", "pibb"):
-        return [{"sigma": _scaled(unit, k)} for k in SIGMA_FACTORS]
+    if method == "power":  # constant σ (Kober's sample 1) or adapted σ (sample 2)
+        return [{"sigma": _scaled(unit, k), "adapt_variance": adapt}
+                for adapt in (False, True) for k in SIGMA_FACTORS]
+    if method == "pibb":
+        return [{"sigma": _scaled(unit, k), "adapt_covariance": adapt}
+                for adapt in (False, True) for k in SIGMA_FACTORS]
     if method == "cmaes":
         uniform = len(set(unit)) == 1
         return [{"sigma": float(f"{k * weight_unit:.6g}")}
