@@ -12,7 +12,8 @@ from wamctl.cli import main
 from wamctl.experiment import (RunSpec, eval_points, make_specs, rollouts_to_fraction, run_learning, run_many,
                                summarize_method)
 
-METHOD_KEYS = {"mean", "std", "median", "final_mean", "final_std", "rollouts_to_95pct", "hyper", "cpu_s"}
+METHOD_KEYS = {"mean", "std", "median", "final_mean", "final_std", "rollouts_to_95pct", "rollouts_to_target",
+               "runs_below_start", "hyper", "cpu_s"}
 
 
 def _bench(capsys, tmp_path, *extra: str) -> dict:
@@ -67,8 +68,10 @@ def test_summaries_of_tasks_are_aggregated_over_runs():
 
 
 def test_bench_end_to_end(capsys, tmp_path):
-    report = _bench(capsys, tmp_path, "--task", "reach", "--methods", "power", "--runs", "2",
+    # PoWER and RWR get the positive transform, eNAC the native (negative) rewards
+    report = _bench(capsys, tmp_path, "--task", "reach", "--methods", "power,enac,rwr", "--runs", "2",
                     "--rollouts", "30", "--workers", "1")
+    assert list(report["methods"]) == ["power", "enac", "rwr"]
     assert {"task", "rollouts", "methods", "seed", "runs", "wall_s", "budget", "png",
             "reference_returns", "is_reaching"} <= set(report)
     assert report["task"] == "reach" and report["runs"] == 2 and report["rollouts"][-1] == 30
