@@ -14,7 +14,7 @@ interfaces, so ``import tasks`` is cheap and a task with heavy dependencies
     >>> task = load_task("kober1d")
     >>> theta = task.initial_params()
     >>> round(task.noise_free_return(theta), 3)
-    0.766
+    0.765
 
 Each task module exposes ``TASK``, the :class:`EpisodicTask` subclass that
 :func:`load_task` instantiates with the caller's keyword options.

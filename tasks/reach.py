@@ -92,7 +92,7 @@ class AffineDMPRollout:
     """
 
     def __init__(self, dmp: DMP) -> None:
-        if _n_dims(dmp) != 1:
+        if dmp.n_dims != 1:
             raise ValueError("AffineDMPRollout needs a 1-DoF DMP")
         self.dmp = dmp
         n, steps = dmp.n_params(), dmp.n_steps
@@ -275,11 +275,6 @@ class QuadraticDMPTask(EpisodicTask):
     def _solve_dmp(self) -> tuple[float, np.ndarray]:
         return self._least_squares(self.affine.z0, self.affine.P)
 
-    def describe(self) -> dict[str, Any]:
-        """Constants of this instance, for the benchmark's JSON."""
-        return {"horizon": self.horizon, "dt": self.dmp.dt if hasattr(self.dmp, "dt") else None,
-                "n_params": self.dmp.n_params(), "optimum": self._best_any, "best_dmp": self._best_dmp}
-
 
 class ReachTask(QuadraticDMPTask):
     """Task 1 of Peters & Schaal 2008 (eq. 51); see the module docstring."""
@@ -289,10 +284,6 @@ class ReachTask(QuadraticDMPTask):
 
 def _stack(traj: Any) -> np.ndarray:
     return np.vstack([np.ravel(traj.q), np.ravel(traj.dq), np.ravel(traj.ddq)])
-
-
-def _n_dims(dmp: DMP) -> int:
-    return int(getattr(dmp, "n_dims", 1))
 
 
 TASK = ReachTask

@@ -11,16 +11,17 @@ Plant (a point mass on a massless rod, viscous joint friction)::
     m l² θ̈ = u − b θ̇ − m g l sin θ,      |u| ≤ u_max
 
 with m = 1 kg, l = 0.5 m, b = 0.05 N m s/rad, g = 9.81 m/s² and
-u_max = 2 N m ≈ 0.41 m g l (Atkeson's torque limits were not recovered: these are
-the project's choice, with the same property). Integrated by semi-implicit
+u_max = 3 N m ≈ 0.61 m g l (Atkeson's torque limits were not recovered: these are
+the project's choice, with the same property; with this limit a bang-bang swing
+needs one swing away, to −1.4 rad, and reaches the top after 1.6 s). Integrated by semi-implicit
 Euler at :data:`SIM_DT` (two substeps per control step).
 
 Policy: a 1-DoF DMP on the joint angle with 9 shape parameters and 1 goal
 parameter (θ = [w_1 … w_9, g], 10 parameters, as the paper), duration
 :data:`DURATION` = 3 s at dt = 0.01 s (T = 300 steps, the whole episode). It is
 initialised by imitation (:meth:`wamctl.dmp.DMP.imitate`) of a human-like
-demonstration (:func:`demonstration`): swing back to −0.8 rad, then over the top
-to π, then hold, built from minimum-jerk segments without regard to the
+demonstration (:func:`demonstration`): swing back to −0.9 rad in 0.6 s, then up
+to π by 1.7 s, then hold, built from minimum-jerk segments without regard to the
 pendulum's dynamics, so under the torque limit it does not reach the top.
 The DMP's reference (q_d, q̇_d, q̈_d), exploration included, is tracked by
 inverse-dynamics feed-forward plus PD, clipped to ±u_max::
@@ -78,7 +79,7 @@ UPRIGHT = math.pi
 def demonstration(dt: float = DT, duration: float = DURATION) -> tuple[np.ndarray, np.ndarray]:
     """A human-like swing-up demonstration of joint angles, ignoring the dynamics.
 
-    Minimum-jerk from 0 to −0.8 rad in 0.5 s, minimum-jerk from −0.8 rad to π in
+    Minimum-jerk from 0 to −0.9 rad in 0.6 s, minimum-jerk from −0.9 rad to π in
     1.1 s, then holding π until ``duration``.
 
     Returns
