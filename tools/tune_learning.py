@@ -40,7 +40,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -166,6 +166,22 @@ def score(curves: list[list[float]], reaching: bool) -> float:
     return float(np.mean(mean))
 
 
+def _map_with_progress(pool: ProcessPoolExecutor, specs: list[RunSpec]) -> list[tuple[list[float] | None, str | None]]:
+    """``_safe_run`` over ``specs`` on ``pool``, in order, with a progress bar on stderr."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    futures = {pool.submit(_safe_run, spec): i for i, spec in enumerate(specs)}
+    out: list[Any] = [None] * len(specs)
+    with Progress(TextColumn("tuning"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=Console(stderr=True)) as progress:
+        bar = progress.add_task("runs", total=len(specs))
+        for future in as_completed(futures):
+            out[futures[future]] = future.result()
+            progress.advance(bar)
+    return out
+
+
 def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
               pool: ProcessPoolExecutor, seed: int = TUNE_SEED) -> list[dict[str, Any]]:
     """Score every (task, method, hyper) point over ``runs`` seeded runs; one row per point."""
@@ -173,7 +189,7 @@ def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
     specs = [RunSpec(task=task, method=method, hyper=tuple(sorted(hyper.items())), seed=children[r],
                      rollouts=TUNE_BUDGET[task], eval_points=eval_points(TUNE_BUDGET[task]), run_index=r)
              for task, method, hyper in points for r in range(runs)]
-    outcomes = list(pool.map(_safe_run, specs, chunksize=2))
+    outcomes = _map_with_progress(pool, specs)
     rows = []
     for p, (task, method, hyper) in enumerate(points):
         mine = outcomes[p * runs:(p + 1) * runs]
@@ -253,8 +269,8 @@ def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[
               f"chosen {best['hyper'] if best else None}", file=sys.stderr)
     table["_meta"] = {t: {"runs": runs, "seed": TUNE_SEED, "budget": TUNE_BUDGET[t],
                           "score": "mean over eval points >= 1 of the mean curve; -log10(cost) if reaching",
-                          "exploration_unit": units[t], "methods": methods,
-                          "wall_s": round(wall, 1), "workers": workers}
+                          "exploration_unit": units[t], "check_runs": CHECK_RUNS,
+                          "last_tuning_wall_s": round(wall, 1), "workers": workers}
                       for t in tasks}
     return table
 
