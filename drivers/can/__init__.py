@@ -1,0 +1,1 @@
+"""Barrett WAM pucks over CAN (python-can): protocol, backend, virtual WAM."""
