@@ -1,0 +1,775 @@
+"""A virtual WAM: seven motor pucks and the safety puck answering on a python-can bus.
+
+The emulator speaks the puck side of :mod:`drivers.can.protocol` (the same
+pure functions the host uses) on any python-can bus: ``virtual`` in-process
+for tests, ``socketcan``/``vcan0`` across processes (``wamctl emulate``).
+
+What it emulates
+----------------
+* Motor pucks (firmware ``motor_firmware``, default 200) and the safety puck
+  (``safety_firmware``, default 150) with their property tables by version:
+  STAT (RESET -> READY wake-up; a puck in RESET answers only the monitor
+  properties), VERS, ROLE, CTS, IPNM, PIDX, GRPA/B/C, MODE, writes of P
+  (zeroing), the safety puck's MODE/ZERO/VL1/VL2/TL1/TL2/IFAULT/PEN.
+* The cycle: a GET P to group 4 makes every ready puck answer on group 3 with
+  its 22-bit count (6 bytes with ``joint_encoders``); packed torques to groups
+  1 and 2 are picked by each puck's PIDX.
+* The pendant (:meth:`VirtualWam.press`): E-stop (motor power off: the pucks
+  fall silent and come back in RESET), Shift+Idle, Shift+Activate (puck MODE
+  follows, as the safety module switches it). The safety puck's MODE can be
+  demoted by the host, never promoted. A puck torque above TL2 makes the
+  safety puck fall back to Idle, as the real one does; the elbow-velocity
+  limits are stored but not enforced here.
+* Faults on demand: :meth:`silence`, :meth:`delay_replies`, :meth:`send_garbage`,
+  :meth:`send_error_frame`, :meth:`bus_off`.
+
+Physics
+-------
+Positions come from an :class:`ArmPhysics`: :class:`MujocoArm` (MuJoCo, the
+same scenes as ``--backend sim``) or :class:`HeldArm` (holds whatever pose it
+is given; protocol tests). Received torques drive it after the transmission
+(``tau_j = J2MP^T tau_m``, ``tau_m = units / IPNM``); a puck not in TORQUE
+mode applies none and brakes resistively (extra joint damping
+``k diag(J2MP^T J2MP)``, implicit in MuJoCo's Euler integrator). Two pacings:
+
+``"torque"`` (default)
+    One control period is simulated per received *pair* of packed-torque
+    frames, so the emulated arm runs in lockstep with the host's loop: the
+    same dynamics as ``--backend sim`` whatever the host's jitter. While no
+    torques arrive, time stands still.
+``"clock"``
+    Periods are simulated as the wall clock passes, holding the last torques
+    (zero after ``hold_timeout`` without a frame, as a watchdog would), like a
+    real arm that never stops.
+
+Reported positions are ``floor(J2MP q CTS / 2 pi) + offset`` counts, where
+``offset`` is set by the host's P writes; at power-up (``zeroed=False``) the
+counters read 0 wherever the arm is, as incremental encoders do.
+
+When the scene has a ball (a body or site named ``ball``), its position is
+published on the loopback UDP stream of :mod:`drivers.can.ball_udp` after
+every simulated period.
+"""
+from __future__ import annotations
+
+import enum
+import heapq
+import importlib
+import itertools
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import can
+import numpy as np
+
+from wamctl.errors import ConfigError
+from wamctl.robot import HOME, N_JOINTS
+
+from . import protocol as p
+from .backend import CAN_ERR_BUSOFF, CAN_ERR_PROT
+from .ball_udp import BallPositionSender
+
+#: Defaults of the emulated pucks. IPNM of pucks 1-6 as in Barrett's
+#: troubleshooting log; puck 7's is unpublished (4961 assumed, as pucks 5, 6).
+DEFAULT_CTS = 4096
+DEFAULT_IPNM = (2700, 2562, 2562, 2700, 4961, 4961, 4961)
+DEFAULT_MOTOR_FIRMWARE = 200
+DEFAULT_SAFETY_FIRMWARE = 150
+#: Joint-encoder counts per joint revolution (libbarrett ``wam7w.conf``), J1..J4.
+JOINT_ENCODER_COUNTS = (1578399, 655360, 655360, 327680, 0, 0, 0)
+#: Motor-side resistive braking of an idle puck [N m s/rad] (an emulation
+#: choice: the arm sinks slowly under gravity, as an idle WAM does).
+IDLE_BRAKE = 0.2
+#: Safety puck defaults at power-up (Barrett WIKI).
+SAFETY_DEFAULTS = {"VL1": 2048, "VL2": 4096, "TL1": 4731, "TL2": 5204, "ZERO": 0, "IFAULT": 0,
+                   "PEN": 0, "SAFE": 0, "VOLTL1": 0, "VOLTL2": 0, "VOLTH1": 0, "VOLTH2": 0,
+                   "PWR": 0, "MAXPWR": 0, "VNOM": 0}
+#: Properties answered with 32-bit (6-byte) replies: those that take two IDs.
+LONG_PROPERTIES = frozenset({"P", "CTS", "MECH", "DP", "E", "OT", "CT", "M", "JP", "JOFST", "PEN",
+                             "SN"})
+#: In "clock" pacing, torques older than this are dropped [s].
+HOLD_TIMEOUT = 0.05
+#: Simulated time the "clock" pacing catches up at most per loop turn [s].
+MAX_CATCH_UP = 0.1
+
+
+# ----------------------------------------------------------------------------- physics
+class ArmPhysics(Protocol):
+    """What the virtual WAM needs from a simulated arm."""
+
+    period: float
+
+    def joint_positions(self) -> np.ndarray:
+        """q [rad], shape (7,)."""
+
+    def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        """Simulate one period under joint torques ``tau`` [N m]; joints with
+        ``braked`` True get the idle brake instead."""
+
+    def ball_position(self) -> np.ndarray | None:
+        """World position of the ball [m], if the scene has one."""
+
+    def sim_time(self) -> float:
+        """Simulated time [s]."""
+
+
+class MujocoArm:
+    """The arm simulated by :class:`drivers.sim.MujocoBackend` in lockstep.
+
+    Parameters
+    ----------
+    scene : scene accepted by MujocoBackend (None = the arm on a stand)
+    period : float
+        Simulated time per step [s].
+    q0 : ndarray, shape (7,)
+        Initial joint positions [rad] (default HOME, where a parked WAM rests).
+    """
+
+    def __init__(self, scene: Any = None, period: float = 0.002, q0: np.ndarray = HOME) -> None:
+        from drivers.sim import MujocoBackend   # the sim driver; only needed here
+
+        self.period = float(period)
+        self._sim = MujocoBackend(period=self.period, realtime=False, scene=scene)
+        self._sim.open()
+        self._sim.reset(np.asarray(q0, dtype=float))
+        self._sim.activate()
+        model = self._sim.model
+        self._dof = np.array([model.jnt_dofadr[model.joint(f"j{i + 1}").id] for i in range(N_JOINTS)])
+        self._damping = model.dof_damping[self._dof].copy()
+        j2mp = p.WAM7_TRANSMISSION.j2mp
+        self._brake = IDLE_BRAKE * np.einsum("mj,mj->j", j2mp, j2mp)
+        self._braked = np.zeros(N_JOINTS, dtype=bool)
+
+    def joint_positions(self) -> np.ndarray:
+        return self._sim.read().q
+
+    def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        if not np.array_equal(braked, self._braked):
+            self._braked = braked.copy()
+            self._sim.model.dof_damping[self._dof] = self._damping + np.where(braked, self._brake, 0.0)
+        self._sim.write(np.where(braked, 0.0, tau))
+        fault = self._sim.fault
+        if fault is not None:   # unstable: restart at rest at the last good pose, and say so
+            self._sim.reset(self._sim.read().q.copy())
+            raise RuntimeError(fault.message)
+
+    def ball_position(self) -> np.ndarray | None:
+        return self._sim.ball_position()
+
+    def sim_time(self) -> float:
+        return self._sim.read().t
+
+    def close(self) -> None:
+        self._sim.close()
+
+
+class HeldArm:
+    """An arm that stays exactly where it is put (:meth:`place`): for protocol
+    tests, where reported counts must be predictable to the count."""
+
+    def __init__(self, q0: np.ndarray = HOME, period: float = 0.002) -> None:
+        self.period = float(period)
+        self.q = np.array(q0, dtype=float).reshape(N_JOINTS)
+        self.last_tau = np.zeros(N_JOINTS)
+        self.steps = 0
+
+    def place(self, q: np.ndarray) -> None:
+        self.q = np.array(q, dtype=float).reshape(N_JOINTS)
+
+    def joint_positions(self) -> np.ndarray:
+        return self.q
+
+    def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        self.last_tau = np.where(braked, 0.0, tau)
+        self.steps += 1
+
+    def ball_position(self) -> np.ndarray | None:
+        return None
+
+    def sim_time(self) -> float:
+        return self.steps * self.period
+
+    def close(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------- scenes
+#: Scene names -> ``module:callable`` returning a scene for MujocoBackend
+#: (None, an MJCF path, an MjSpec or an MjModel). ``stand`` is the default.
+SCENES: dict[str, str | None] = {
+    "stand": None,
+    "ballcup": "tasks.ballcup:build_scene",
+}
+
+
+def resolve_scene(spec: str | None) -> Any:
+    """A ``--scene`` value -> what MujocoBackend takes.
+
+    ``None``/``"stand"``: the arm on a stand; a name in :data:`SCENES`; any
+    ``package.module:callable`` (called without arguments); or an MJCF file path.
+
+    Raises
+    ------
+    ConfigError
+        Unknown name, missing file or a factory that cannot be imported.
+    """
+    if spec is None:
+        return None
+    target = SCENES.get(spec, spec)
+    if target is None:
+        return None
+    path = Path(target)
+    if path.suffix.lower() == ".xml" or path.exists():
+        if not path.is_file():
+            raise ConfigError("no such MJCF file", source="--scene", value=spec)
+        return str(path)
+    module_name, sep, attr = target.partition(":")
+    if not sep:
+        raise ConfigError(f"not a scene name ({', '.join(sorted(SCENES))}), an MJCF file or "
+                          f"module:callable", source="--scene", value=spec)
+    try:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f"cannot load the scene factory {target!r}: {err}",
+                          source="--scene", value=spec) from err
+    return factory()
+
+
+# ----------------------------------------------------------------------------- pucks
+class PendantButton(enum.Enum):
+    ESTOP = "estop"
+    IDLE = "idle"
+    ACTIVATE = "activate"
+
+
+@dataclass
+class VirtualMotorPuck:
+    """Puck-side state of one motor puck."""
+
+    node: int
+    firmware: int = DEFAULT_MOTOR_FIRMWARE
+    role: int = p.PuckType.TATER
+    cts: int = DEFAULT_CTS
+    ipnm: int = 2700
+    pidx: int = 1
+    groups: tuple[int, int, int] = (0, 1, 4)
+    status: p.PuckStatus = p.PuckStatus.RESET
+    mode: p.MotorMode = p.MotorMode.IDLE
+    #: Counts added to the true motor angle (set by P writes).
+    offset: int = 0
+    torque: int = 0
+    powered: bool = True
+    silent: bool = False
+    reply_delay: float = 0.0
+    extra: dict[str, int] = field(default_factory=dict)
+
+    def table(self) -> dict[str, int]:
+        return p.property_table(self.role, self.firmware, self.status)
+
+    def value(self, name: str, true_counts: int) -> int | None:
+        fixed = {"VERS": self.firmware, "ROLE": self.role, "SN": 1000 + self.node, "ID": self.node,
+                 "STAT": int(self.status), "ERROR": 0, "MODE": int(self.mode), "CTS": self.cts,
+                 "IPNM": self.ipnm, "PIDX": self.pidx, "GRPA": self.groups[0],
+                 "GRPB": self.groups[1], "GRPC": self.groups[2], "T": self.torque,
+                 "P": true_counts + self.offset, "JIDX": self.node, "POLES": 6 if self.node == 7 else 12}
+        if name in fixed:
+            return fixed[name]
+        return self.extra.get(name, 0)
+
+
+@dataclass
+class VirtualSafetyPuck:
+    node: int = p.SAFETY_PUCK_ID
+    firmware: int = DEFAULT_SAFETY_FIRMWARE
+    role: int = p.PuckType.SAFETY
+    status: p.PuckStatus = p.PuckStatus.READY
+    mode: p.SafetyMode = p.SafetyMode.IDLE
+    props: dict[str, int] = field(default_factory=lambda: dict(SAFETY_DEFAULTS))
+    silent: bool = False
+
+    def table(self) -> dict[str, int]:
+        return p.property_table(self.role, self.firmware, self.status)
+
+    def value(self, name: str) -> int:
+        fixed = {"VERS": self.firmware, "ROLE": self.role, "SN": 1010, "ID": self.node,
+                 "STAT": int(self.status), "ERROR": 0, "MODE": int(self.mode)}
+        return fixed.get(name, self.props.get(name, 0))
+
+
+@dataclass
+class EmulatorStatistics:
+    frames_received: int = 0
+    position_requests: int = 0
+    torque_pairs: int = 0
+    property_gets: int = 0
+    property_sets: int = 0
+    ignored: int = 0
+    malformed: int = 0
+    frames_sent: int = 0
+    send_failures: int = 0
+    garbage_sent: int = 0
+    steps: int = 0
+    physics_error: str | None = None
+
+
+# ----------------------------------------------------------------------------- the WAM
+class VirtualWam:
+    """Seven motor pucks and a safety puck on ``bus``, driven by ``physics``.
+
+    Parameters
+    ----------
+    bus : can.BusABC
+        The emulator's own bus object (on the same channel as the host's).
+    physics : ArmPhysics
+        :class:`MujocoArm` or :class:`HeldArm`.
+    pacing : {"torque", "clock"}
+        See the module docstring.
+    zeroed : bool
+        Start with the safety puck's ZERO flag set and the counters true
+        (as if the host had defined the position); default: a fresh power-up.
+    awake : bool
+        Start with the pucks READY instead of in RESET.
+    safety_mode : SafetyMode
+        The pendant's state at start (default Shift-idle).
+    motor_firmware, safety_firmware : int
+        Firmware versions reported (VERS); selects the property tables.
+    joint_encoders : bool
+        Pucks 1-4 report a joint encoder (ROLE bit 0x4000, 6-byte replies).
+    ball_udp : str, optional
+        ``HOST:PORT`` for ball positions (default 127.0.0.1:50555); only used
+        when the scene has a ball.
+    ipnm, cts : sequences of 7 int, optional
+        Per-puck IPNM and CTS.
+    """
+
+    def __init__(self, bus: can.BusABC, physics: ArmPhysics, *, pacing: str = "torque",
+                 zeroed: bool = False, awake: bool = False,
+                 safety_mode: p.SafetyMode = p.SafetyMode.IDLE,
+                 motor_firmware: int = DEFAULT_MOTOR_FIRMWARE,
+                 safety_firmware: int = DEFAULT_SAFETY_FIRMWARE, joint_encoders: bool = False,
+                 ball_udp: str | None = None, ipnm: tuple[int, ...] = DEFAULT_IPNM,
+                 cts: tuple[int, ...] | None = None) -> None:
+        if pacing not in ("torque", "clock"):
+            raise ValueError(f"pacing must be 'torque' or 'clock', got {pacing!r}")
+        p.motor_properties(motor_firmware), p.safety_properties(safety_firmware)  # refuse early
+        self.bus = bus
+        self.physics = physics
+        self.pacing = pacing
+        self.transmission = p.WAM7_TRANSMISSION
+        self.stats = EmulatorStatistics()
+        cts = cts or (DEFAULT_CTS,) * N_JOINTS
+        status = p.PuckStatus.READY if awake else p.PuckStatus.RESET
+        self.pucks: dict[int, VirtualMotorPuck] = {}
+        for j, node in enumerate(p.WAM_PUCK_IDS):
+            lower = node <= 4
+            role = int(p.PuckType.TATER) | (p.ROLE_JOINT_ENCODER if joint_encoders and lower else 0)
+            self.pucks[node] = VirtualMotorPuck(
+                node, motor_firmware, role, int(cts[j]), int(ipnm[j]),
+                pidx=node if lower else node - 4,
+                groups=(p.Group.WHOLE_BUS, p.Group.LOWER_TORQUE if lower else p.Group.UPPER_TORQUE,
+                        p.Group.WAM), status=status)
+        self.safety = VirtualSafetyPuck(firmware=safety_firmware, mode=safety_mode)
+        if zeroed:
+            self.safety.props["ZERO"] = 1
+        else:   # incremental encoders: the counters read 0 at power-up, wherever the arm is
+            counts = self._true_counts()
+            for j, puck in enumerate(self.pucks.values()):
+                puck.offset = -int(counts[j])
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._scheduled: list[tuple[float, int, can.Message]] = []
+        self._sequence = itertools.count()
+        self._torque_groups_seen: set[int] = set()
+        self._last_torque_time = -math.inf
+        self._next_step = 0.0
+        self._ball = BallPositionSender(ball_udp) if physics.ball_position() is not None else None
+        self._garbage_rng = np.random.default_rng(0)
+        self.error: BaseException | None = None
+
+    # -- lifecycle ---------------------------------------------------------------------
+    def start(self) -> "VirtualWam":
+        """Answer on the bus from a background thread."""
+        if self._thread is None:
+            self._stop.clear()
+            self._next_step = time.monotonic() + self.physics.period
+            self._thread = threading.Thread(target=self._run, name="virtual-wam", daemon=True)
+            self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._ball is not None:
+            self._ball.close()
+            self._ball = None
+
+    def __enter__(self) -> "VirtualWam":
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def _run(self) -> None:
+        try:
+            while not self._stop.is_set():
+                timeout = self._next_timeout()
+                msg = self.bus.recv(timeout=timeout)
+                with self._lock:
+                    if msg is not None:
+                        self.handle(msg)
+                    self._send_due()
+                    if self.pacing == "clock":
+                        self._step_on_clock()
+        except Exception as err:   # noqa: BLE001 - reported through .error, the thread ends
+            self.error = err
+
+    def _next_timeout(self) -> float:
+        now = time.monotonic()
+        due = [now + 0.05]
+        if self._scheduled:
+            due.append(self._scheduled[0][0])
+        if self.pacing == "clock":
+            due.append(self._next_step)
+        return max(0.0, min(due) - now)
+
+    # -- the pendant and faults (thread-safe) --------------------------------------------
+    def press(self, button: PendantButton | str) -> p.SafetyMode:
+        """Press a pendant button; returns the new safety MODE.
+
+        ``estop`` cuts motor power (pucks silent, back in RESET when power
+        returns); ``idle`` (Shift+Idle) leaves E-stop or demotes Active;
+        ``activate`` (Shift+Activate) works only from Idle.
+        """
+        button = PendantButton(button)
+        with self._lock:
+            safety = self.safety
+            if button is PendantButton.ESTOP:
+                safety.mode = p.SafetyMode.ESTOP
+                for puck in self.pucks.values():
+                    puck.powered, puck.status, puck.mode, puck.torque = False, p.PuckStatus.RESET, \
+                        p.MotorMode.IDLE, 0
+            elif button is PendantButton.IDLE:
+                safety.mode = p.SafetyMode.IDLE
+                for puck in self.pucks.values():
+                    puck.powered = True
+                    puck.mode = p.MotorMode.IDLE
+            elif safety.mode is p.SafetyMode.IDLE:
+                safety.mode = p.SafetyMode.ACTIVE
+                for puck in self.pucks.values():
+                    if puck.status is p.PuckStatus.READY:
+                        puck.mode = p.MotorMode.TORQUE
+            return safety.mode
+
+    def silence(self, node: int, silent: bool = True) -> None:
+        """Make puck ``node`` (1..7 or 10) stop answering, or answer again."""
+        with self._lock:
+            if node == p.SAFETY_PUCK_ID:
+                self.safety.silent = silent
+            else:
+                self.pucks[node].silent = silent
+
+    def delay_replies(self, node: int, delay: float) -> None:
+        """Send puck ``node``'s position replies ``delay`` seconds late (0: on time)."""
+        with self._lock:
+            self.pucks[node].reply_delay = float(delay)
+
+    def send_error_frame(self, error_class: int = CAN_ERR_PROT) -> None:
+        """Put one SocketCAN error frame (class bits ``error_class``) on the bus."""
+        self._send(can.Message(arbitration_id=error_class, is_error_frame=True,
+                               is_extended_id=False, data=bytes(8)))
+
+    def bus_off(self) -> None:
+        """Emulate the host controller going bus-off: the error frame a driver
+        reports, then silence (nothing gets through any more)."""
+        self.send_error_frame(CAN_ERR_BUSOFF)
+        for node in (*p.WAM_PUCK_IDS, p.SAFETY_PUCK_ID):
+            self.silence(node)
+
+    def send_garbage(self, count: int, seed: int | None = None, *,
+                     error_frames: bool = False) -> int:
+        """Send ``count`` random frames no real puck would: random standard and
+        extended IDs, remote frames, wrong lengths on the pucks' reply IDs, and
+        (with ``error_frames``) error frames of random classes other than
+        bus-off. Never the exact format of a valid reply from an existing puck
+        (on a real bus two senders cannot share an ID). Returns the number sent."""
+        rng = self._garbage_rng if seed is None else np.random.default_rng(seed)
+        sent = 0
+        for _ in range(count):
+            msg = self._garbage_frame(rng, error_frames)
+            if self._send(msg):
+                sent += 1
+        self.stats.garbage_sent += sent
+        return sent
+
+    def _garbage_frame(self, rng: np.random.Generator, error_frames: bool) -> can.Message:
+        kinds = ("extended", "remote", "bad_length", "stranger") + (("error",) if error_frames else ())
+        kind = kinds[int(rng.integers(0, len(kinds)))]
+        dlc = int(rng.integers(0, 9))
+        data = bytes(rng.integers(0, 256, dlc, dtype=np.uint8))
+        if kind == "extended":
+            return can.Message(arbitration_id=int(rng.integers(0, 1 << 29)), data=data,
+                               is_extended_id=True)
+        if kind == "remote":
+            return can.Message(arbitration_id=int(rng.integers(0, 0x800)), is_remote_frame=True,
+                               dlc=dlc, is_extended_id=False)
+        if kind == "bad_length":   # a puck's reply ID with a length its format never has
+            puck = int(rng.choice([*p.WAM_PUCK_IDS, p.SAFETY_PUCK_ID]))
+            group = int(rng.choice([p.Group.POSITION_REPLY, p.Group.PROPERTY_REPLY]))
+            valid = (3, 6) if group == p.Group.POSITION_REPLY else (4, 6)
+            n = int(rng.choice([n for n in range(9) if n not in valid]))
+            return can.Message(arbitration_id=p.reply_id(puck, group),
+                               data=bytes(rng.integers(0, 256, n, dtype=np.uint8)), is_extended_id=False)
+        if kind == "error":        # any error class but bus-off
+            error_class = (int(rng.integers(1, 0x200)) & ~CAN_ERR_BUSOFF) | CAN_ERR_PROT
+            return can.Message(arbitration_id=error_class, is_error_frame=True, data=bytes(8),
+                               is_extended_id=False)
+        # "stranger": any standard ID except a group frame from an existing puck
+        while True:
+            can_id = int(rng.integers(0, 0x800))
+            source, _, to_group = p.decode_id(can_id)
+            if not (to_group and source in (*self.pucks, p.SAFETY_PUCK_ID)):
+                return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
+
+    # -- frame handling ------------------------------------------------------------------
+    def handle(self, msg: can.Message) -> None:
+        """React to one frame from the host (or anyone). Never raises on bad input."""
+        self.stats.frames_received += 1
+        if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
+                or msg.arbitration_id > p.MAX_STANDARD_ID):
+            self.stats.ignored += 1
+            return
+        source, destination, to_group = p.decode_id(msg.arbitration_id)
+        if source != p.HOST_ID:
+            self.stats.ignored += 1   # puck-to-group traffic (our own replies on a shared bus)
+            return
+        data = bytes(msg.data)
+        if to_group and destination in (p.Group.LOWER_TORQUE, p.Group.UPPER_TORQUE) \
+                and len(data) == p.PACKED_TORQUE_LENGTH:
+            self._on_torques(destination, data)
+            return
+        try:
+            message = p.decode_property(data)
+        except p.MalformedFrameError:
+            self.stats.malformed += 1
+            return
+        addressed = self._addressed(destination, to_group)
+        if not addressed:
+            self.stats.ignored += 1
+            return
+        for node in addressed:
+            if message.value is None:
+                self._on_get(node, message.prop)
+            else:
+                self.stats.property_sets += 1
+                self._on_set(node, message.prop, message.value)
+
+    def _addressed(self, destination: int, to_group: bool) -> list[int]:
+        if not to_group:
+            if destination in self.pucks or destination == p.SAFETY_PUCK_ID:
+                return [destination]
+            return []
+        return [node for node, puck in self.pucks.items() if destination in puck.groups]
+
+    def _answers(self, node: int) -> bool:
+        if node == p.SAFETY_PUCK_ID:
+            return not self.safety.silent
+        puck = self.pucks[node]
+        return puck.powered and not puck.silent
+
+    def _name(self, node: int, prop: int) -> str | None:
+        puck = self.safety if node == p.SAFETY_PUCK_ID else self.pucks[node]
+        try:
+            table = puck.table()
+        except p.UnsupportedFirmwareError:
+            return None
+        for name, pid in table.items():
+            if pid == prop:
+                return name
+        return None
+
+    def _on_get(self, node: int, prop: int) -> None:
+        if not self._answers(node):
+            return
+        name = self._name(node, prop)
+        if name is None:
+            return   # the firmware lacks it: real pucks stay quiet too
+        self.stats.property_gets += 1
+        if node == p.SAFETY_PUCK_ID:
+            value = self.safety.value(name)
+        else:
+            puck = self.pucks[node]
+            if name == "P" and puck.status is p.PuckStatus.READY:
+                self.stats.position_requests += 1
+                self._reply_position(puck)
+                return
+            value = puck.value(name, int(self._true_counts()[node - 1]))
+        length = p.LONG_VALUE_LENGTH if (name in LONG_PROPERTIES or not
+                                         p.INT16_MIN <= value <= p.INT16_MAX) else p.SHORT_VALUE_LENGTH
+        value = max(p.INT32_MIN, min(p.INT32_MAX, int(value)))
+        self._send(can.Message(arbitration_id=p.reply_id(node, p.Group.PROPERTY_REPLY),
+                               data=p.encode_reply(prop, value, length), is_extended_id=False))
+
+    def _reply_position(self, puck: VirtualMotorPuck) -> None:
+        j = puck.node - 1
+        counts = int(self._true_counts()[j]) + puck.offset
+        if puck.role & p.ROLE_JOINT_ENCODER:
+            q = self.physics.joint_positions()[j]
+            joint_counts = int(math.floor(q * JOINT_ENCODER_COUNTS[j] / (2 * math.pi)))
+            data = p.encode_combined_position(counts, joint_counts)
+        else:
+            data = p.encode_position(counts)
+        msg = can.Message(arbitration_id=p.reply_id(puck.node, p.Group.POSITION_REPLY), data=data,
+                          is_extended_id=False)
+        if puck.reply_delay > 0.0:
+            heapq.heappush(self._scheduled, (time.monotonic() + puck.reply_delay,
+                                             next(self._sequence), msg))
+        else:
+            self._send(msg)
+
+    def _on_set(self, node: int, prop: int, value: int) -> None:
+        if node == p.SAFETY_PUCK_ID:
+            self._on_safety_set(prop, value)
+            return
+        puck = self.pucks[node]
+        if not puck.powered:
+            return
+        name = self._name(node, prop)
+        if name is None:
+            return
+        if name == "STAT":
+            if value == p.PuckStatus.READY:
+                puck.status = p.PuckStatus.READY   # woken (a real puck takes < 1 s)
+        elif puck.status is not p.PuckStatus.READY:
+            return    # the monitor ignores everything else
+        elif name == "P":
+            puck.offset = int(value) - int(self._true_counts()[node - 1])
+        elif name == "MODE":
+            try:
+                mode = p.MotorMode(value)
+            except ValueError:
+                self.stats.malformed += 1
+                return
+            # the safety module keeps the motors off unless it is active
+            puck.mode = mode if self.safety.mode is p.SafetyMode.ACTIVE else p.MotorMode.IDLE
+        elif name == "T":
+            puck.torque = p.saturate_torque(value)
+        elif name in ("CTS", "IPNM", "PIDX"):
+            setattr(puck, name.lower(), int(value))
+        elif name in ("GRPA", "GRPB", "GRPC"):
+            groups = list(puck.groups)
+            groups["ABC".index(name[-1])] = int(value)
+            puck.groups = tuple(groups)  # type: ignore[assignment]
+        else:
+            puck.extra[name] = int(value)
+
+    def _on_safety_set(self, prop: int, value: int) -> None:
+        name = self._name(p.SAFETY_PUCK_ID, prop)
+        if name is None:
+            return
+        safety = self.safety
+        if name == "MODE":
+            # firmware ignores promotions (E-stop -> Idle, Idle -> Active)
+            if 0 <= value < safety.mode:
+                self._demote(p.SafetyMode(value))
+        elif name not in ("VERS", "ROLE", "SN", "ID", "STAT", "ERROR"):
+            safety.props[name] = int(value)
+
+    def _demote(self, mode: p.SafetyMode) -> None:
+        self.press(PendantButton.ESTOP if mode is p.SafetyMode.ESTOP else PendantButton.IDLE)
+
+    def _on_torques(self, group: int, data: bytes) -> None:
+        try:
+            prop, slots = p.unpack_torques(data)
+        except p.MalformedFrameError:
+            self.stats.malformed += 1
+            return
+        for puck in self.pucks.values():
+            if group in puck.groups and puck.powered and puck.status is p.PuckStatus.READY \
+                    and self._name(puck.node, prop) == "T":
+                puck.torque = slots[puck.pidx - 1]
+        tl2 = self.safety.props.get("TL2", 0)
+        if self.safety.mode is p.SafetyMode.ACTIVE and tl2 > 0 and any(
+                abs(puck.torque) > tl2 for puck in self.pucks.values() if puck.mode is p.MotorMode.TORQUE):
+            self.press(PendantButton.IDLE)      # the safety puck's torque fault
+        self._last_torque_time = time.monotonic()
+        self._torque_groups_seen.add(group)
+        if self.pacing == "torque" and len(self._torque_groups_seen) == 2:
+            self._torque_groups_seen.clear()
+            self.stats.torque_pairs += 1
+            self._step()
+
+    # -- physics -------------------------------------------------------------------------
+    def _true_counts(self) -> np.ndarray:
+        theta_m = self.transmission.joint_to_motor_position(self.physics.joint_positions())
+        return p.radians_to_counts(theta_m, [puck.cts for puck in self.pucks.values()])
+
+    def joint_torques(self) -> tuple[np.ndarray, np.ndarray]:
+        """(joint torques [N m] the pucks apply now, braked mask) from the puck commands."""
+        active = self.safety.mode is p.SafetyMode.ACTIVE
+        tau_motor = np.zeros(N_JOINTS)
+        braked = np.ones(N_JOINTS, dtype=bool)
+        for j, puck in enumerate(self.pucks.values()):
+            if active and puck.powered and puck.mode is p.MotorMode.TORQUE:
+                tau_motor[j] = puck.torque / puck.ipnm
+                braked[j] = False
+        return self.transmission.motor_to_joint_torque(tau_motor), braked
+
+    def _step(self) -> None:
+        tau, braked = self.joint_torques()
+        if self.pacing == "clock" and time.monotonic() - self._last_torque_time > HOLD_TIMEOUT:
+            tau = np.zeros(N_JOINTS)
+        try:
+            self.physics.step(tau, braked)
+        except Exception as err:   # noqa: BLE001 - an unstable sim must not kill the pucks
+            self.stats.physics_error = str(err)
+        self.stats.steps += 1
+        if self._ball is not None:
+            position = self.physics.ball_position()
+            if position is not None:
+                self._ball.send(self.physics.sim_time(), position)
+
+    def _step_on_clock(self) -> None:
+        now = time.monotonic()
+        if now < self._next_step:
+            return
+        due = int((now - self._next_step) / self.physics.period) + 1
+        limit = max(1, int(MAX_CATCH_UP / self.physics.period))
+        for _ in range(min(due, limit)):
+            self._step()
+        self._next_step += due * self.physics.period
+
+    # -- sending --------------------------------------------------------------------------
+    def _send(self, msg: can.Message) -> bool:
+        try:
+            self.bus.send(msg, timeout=0.01)
+        except (can.CanError, OSError):
+            self.stats.send_failures += 1
+            return False
+        self.stats.frames_sent += 1
+        return True
+
+    def _send_due(self) -> None:
+        now = time.monotonic()
+        while self._scheduled and self._scheduled[0][0] <= now:
+            _, _, msg = heapq.heappop(self._scheduled)
+            self._send(msg)
+
+    # -- inspection ------------------------------------------------------------------------
+    def snapshot(self) -> dict[str, Any]:
+        """The emulator's state for displays and tests."""
+        with self._lock:
+            return {
+                "safety_mode": self.safety.mode.name, "zeroed": self.safety.props.get("ZERO") == 1,
+                "pucks": {n: {"status": pk.status.name, "mode": pk.mode.name, "torque": pk.torque,
+                              "silent": pk.silent, "powered": pk.powered}
+                          for n, pk in self.pucks.items()},
+                "q": self.physics.joint_positions().tolist(), "t": self.physics.sim_time(),
+                "stats": dict(vars(self.stats)),
+            }
