@@ -53,6 +53,7 @@ every simulated period.
 from __future__ import annotations
 
 import enum
+import functools
 import heapq
 import importlib
 import itertools
@@ -168,23 +169,31 @@ class MujocoArm:
 
 
 class HeldArm:
-    """An arm that stays exactly where it is put (:meth:`place`): for protocol
-    tests, where reported counts must be predictable to the count."""
+    """An arm that goes exactly where it is put: it rests at the pose given to
+    :meth:`place` or moves from it at a constant joint velocity, on the wall
+    clock. For protocol tests, where the reported counts must be predictable
+    to the count; torques are recorded, not simulated."""
 
     def __init__(self, q0: np.ndarray = HOME, period: float = 0.002) -> None:
         self.period = float(period)
-        self.q = np.array(q0, dtype=float).reshape(N_JOINTS)
         self.last_tau = np.zeros(N_JOINTS)
+        self.last_braked = np.ones(N_JOINTS, dtype=bool)
         self.steps = 0
+        self.place(q0)
 
-    def place(self, q: np.ndarray) -> None:
-        self.q = np.array(q, dtype=float).reshape(N_JOINTS)
+    def place(self, q: np.ndarray, velocity: np.ndarray | None = None) -> None:
+        """Put the arm at ``q`` [rad], moving at ``velocity`` [rad/s] from now on."""
+        self._q0 = np.array(q, dtype=float).reshape(N_JOINTS)
+        self._velocity = np.zeros(N_JOINTS) if velocity is None else \
+            np.array(velocity, dtype=float).reshape(N_JOINTS)
+        self._t0 = time.monotonic()
 
     def joint_positions(self) -> np.ndarray:
-        return self.q
+        return self._q0 + self._velocity * (time.monotonic() - self._t0)
 
     def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
         self.last_tau = np.where(braked, 0.0, tau)
+        self.last_braked = braked.copy()
         self.steps += 1
 
     def ball_position(self) -> np.ndarray | None:
@@ -240,6 +249,16 @@ def resolve_scene(spec: str | None) -> Any:
 
 
 # ----------------------------------------------------------------------------- pucks
+@functools.lru_cache(maxsize=64)
+def _property_names(role: int, firmware: int, status: int) -> dict[int, str]:
+    """Property ID -> name for a puck in this state (what it answers to)."""
+    try:
+        table = p.property_table(role, firmware, status)
+    except p.UnsupportedFirmwareError:   # an old puck: the common IDs are all we know
+        table = dict(p.COMMON_PROPERTIES)
+    return {pid: name for name, pid in table.items()}
+
+
 class PendantButton(enum.Enum):
     ESTOP = "estop"
     IDLE = "idle"
@@ -267,10 +286,7 @@ class VirtualMotorPuck:
     reply_delay: float = 0.0
     extra: dict[str, int] = field(default_factory=dict)
 
-    def table(self) -> dict[str, int]:
-        return p.property_table(self.role, self.firmware, self.status)
-
-    def value(self, name: str, true_counts: int) -> int | None:
+    def value(self, name: str, true_counts: int) -> int:
         fixed = {"VERS": self.firmware, "ROLE": self.role, "SN": 1000 + self.node, "ID": self.node,
                  "STAT": int(self.status), "ERROR": 0, "MODE": int(self.mode), "CTS": self.cts,
                  "IPNM": self.ipnm, "PIDX": self.pidx, "GRPA": self.groups[0],
@@ -290,9 +306,6 @@ class VirtualSafetyPuck:
     mode: p.SafetyMode = p.SafetyMode.IDLE
     props: dict[str, int] = field(default_factory=lambda: dict(SAFETY_DEFAULTS))
     silent: bool = False
-
-    def table(self) -> dict[str, int]:
-        return p.property_table(self.role, self.firmware, self.status)
 
     def value(self, name: str) -> int:
         fixed = {"VERS": self.firmware, "ROLE": self.role, "SN": 1010, "ID": self.node,
@@ -336,7 +349,9 @@ class VirtualWam:
     safety_mode : SafetyMode
         The pendant's state at start (default Shift-idle).
     motor_firmware, safety_firmware : int
-        Firmware versions reported (VERS); selects the property tables.
+        Firmware versions reported (VERS); selects the property tables. A
+        version without a known table answers only the common properties
+        (VERS, ROLE, STAT, ...), so hosts can be tested against old pucks.
     joint_encoders : bool
         Pucks 1-4 report a joint encoder (ROLE bit 0x4000, 6-byte replies).
     ball_udp : str, optional
@@ -355,7 +370,6 @@ class VirtualWam:
                  cts: tuple[int, ...] | None = None) -> None:
         if pacing not in ("torque", "clock"):
             raise ValueError(f"pacing must be 'torque' or 'clock', got {pacing!r}")
-        p.motor_properties(motor_firmware), p.safety_properties(safety_firmware)  # refuse early
         self.bus = bus
         self.physics = physics
         self.pacing = pacing
@@ -585,14 +599,7 @@ class VirtualWam:
 
     def _name(self, node: int, prop: int) -> str | None:
         puck = self.safety if node == p.SAFETY_PUCK_ID else self.pucks[node]
-        try:
-            table = puck.table()
-        except p.UnsupportedFirmwareError:
-            return None
-        for name, pid in table.items():
-            if pid == prop:
-                return name
-        return None
+        return _property_names(puck.role, puck.firmware, int(puck.status)).get(prop)
 
     def _on_get(self, node: int, prop: int) -> None:
         if not self._answers(node):
