@@ -1,0 +1,418 @@
+"""MuJoCo backend: the WAM simulated in a scene, in lockstep or paced by the wall clock.
+
+The control loop sees the same :class:`~wamctl.backend.Backend` as on the real
+arm: ``read()`` the joint state, ``write()`` seven joint torques. One control
+period of length ``period`` is simulated as ``n_substeps`` MuJoCo steps of
+``physics_dt = period / n_substeps`` under a zero-order hold of the torque, as
+the pucks hold a current between two CAN frames.
+
+Two clocks
+----------
+lockstep (``realtime=False``)
+    ``write(tau)`` advances exactly one period; ``read()`` reports. Simulation
+    time is ``k * period`` after ``k`` writes and runs as fast as the CPU allows.
+    Deterministic: the same torques give bit-identical states.
+real time (``realtime=True``)
+    Simulation time follows ``time.monotonic``: ``read()`` first simulates the
+    whole periods that have elapsed on the wall clock since ``open()`` (or the
+    last :meth:`MujocoBackend.reset`) and not yet been simulated, holding the
+    last torque; ``write(tau)`` only stores the torque. Reported times are
+    simulation times.
+
+Outside ``ACTIVE`` the applied torque is zero (the arm is limp, as idle pucks
+are), and time still advances, so a falling or settling arm can be watched.
+
+Simulation-only API (for tasks, rendering and tests, not part of ``Backend``):
+:attr:`model`, :attr:`data`, :meth:`reset`, :meth:`body_position`,
+:meth:`site_position`, :meth:`body_velocity`, :meth:`apply_wrench`,
+:meth:`clear_wrenches`, :meth:`open_viewer`, :attr:`time`.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from wamctl.backend import Backend, BackendFault, JointState, Lifecycle, Status
+from wamctl.errors import BackendError, LifecycleError
+from wamctl.robot import JOINT_NAMES, N_JOINTS
+
+from .scene import SceneLike, choose_physics_dt, load_scene
+from .stability import InstabilityMonitor
+
+#: Actuator name of joint ``j<i>``.
+MOTOR_SUFFIX = "_motor"
+#: Name of the tracked ball (a body or a site) in task scenes.
+BALL_NAME = "ball"
+#: In real-time mode, the most simulation time one read() may catch up [s].
+#: If the simulation cannot keep up with the wall clock (a heavy scene), the
+#: excess wall time is dropped and counted in ``describe()["overruns"]``
+#: instead of letting the backlog grow without bound.
+MAX_CATCH_UP = 0.1
+
+
+class MujocoBackend(Backend):
+    """The WAM in MuJoCo.
+
+    Parameters
+    ----------
+    period : float
+        Control period [s] (default 2 ms, the WAM's 500 Hz loop).
+    realtime : bool
+        Pace simulation time by the wall clock instead of by ``write()``.
+    scene : None, str, Path, mujoco.MjSpec or mujoco.MjModel
+        ``None``: the arm on a stand (``drivers/sim/scenes/stand.xml``). A path
+        to an MJCF, a spec (tasks add a cup to ``link7`` of
+        ``wamctl.model.WAM7_XML``) or a compiled model. It must contain the
+        joints ``j1..j7`` and the motors ``j1_motor..j7_motor``; other degrees
+        of freedom (a string, a ball) are simulated but not reported.
+    physics_dt : float, optional
+        MuJoCo step [s]; must divide ``period``. Default: the scene's
+        ``<option timestep>`` if it divides ``period``, else the largest
+        ``period / n`` not above 1 ms.
+    seed : int, optional
+        Seeds the small random perturbation of the initial arm pose
+        (``initial_noise``); ``None`` starts exactly at ``qpos0``. Kept so runs
+        that want varied starts are reproducible.
+    initial_noise : float
+        Standard deviation [rad] of that perturbation (used only with ``seed``).
+
+    Raises
+    ------
+    ValueError
+        Bad ``period``/``physics_dt`` or a scene without the arm's joints/motors.
+    """
+
+    name = "sim"
+
+    def __init__(self, period: float = 0.002, realtime: bool = False, scene: SceneLike = None,
+                 physics_dt: float | None = None, seed: int | None = None,
+                 initial_noise: float = 0.0) -> None:
+        super().__init__(period)
+        self.realtime = bool(realtime)
+        self.lockstep = not self.realtime
+        self._model, self.scene_name = load_scene(scene)
+        self.physics_dt, self.n_substeps = choose_physics_dt(
+            self.period, float(self._model.opt.timestep), physics_dt)
+        self._model.opt.timestep = self.physics_dt
+        self._data = mujoco.MjData(self._model)
+        self._qpos_adr, self._qvel_adr = self._arm_addresses(self._model)
+        self._ctrl_ids, self._ctrl_low, self._ctrl_high = self._arm_motors(self._model)
+        self._rng = np.random.default_rng(seed)
+        self._seeded = seed is not None
+        self.initial_noise = float(initial_noise)
+        self._monitor = InstabilityMonitor(self._model)
+        self._state = JointState()
+        self._good_time = 0.0
+        self._tau = np.zeros(N_JOINTS)        # torque held by the zero-order hold
+        self._ticks = 0                       # control periods simulated since reset
+        self._wall_start = 0.0                # realtime: monotonic time at tick 0
+        self._overruns = 0
+        self._stale = False                   # data's derived quantities lag qpos/qvel
+        self._viewer: Any = None
+
+    # -- scene checks ------------------------------------------------------------
+    @staticmethod
+    def _arm_addresses(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray]:
+        qpos, qvel = [], []
+        for name in JOINT_NAMES:
+            jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if jid < 0:
+                raise ValueError(f"sim scene: no joint {name!r}; the scene must include the WAM "
+                                 f"(wamctl/model/wam7.xml, joints {', '.join(JOINT_NAMES)})")
+            if model.jnt_type[jid] != mujoco.mjtJoint.mjJNT_HINGE:
+                raise ValueError(f"sim scene: joint {name!r} must be a hinge")
+            qpos.append(model.jnt_qposadr[jid])
+            qvel.append(model.jnt_dofadr[jid])
+        return np.array(qpos), np.array(qvel)
+
+    @staticmethod
+    def _arm_motors(model: mujoco.MjModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ids = []
+        for name in JOINT_NAMES:
+            aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, name + MOTOR_SUFFIX)
+            if aid < 0:
+                raise ValueError(f"sim scene: no actuator {name + MOTOR_SUFFIX!r} (a motor on "
+                                 f"joint {name!r} is needed to apply torques)")
+            ids.append(aid)
+        ids_arr = np.array(ids)
+        low = np.full(N_JOINTS, -np.inf)
+        high = np.full(N_JOINTS, np.inf)
+        limited = model.actuator_ctrllimited[ids_arr].astype(bool)
+        low[limited] = model.actuator_ctrlrange[ids_arr[limited], 0]
+        high[limited] = model.actuator_ctrlrange[ids_arr[limited], 1]
+        return ids_arr, low, high
+
+    # -- lifecycle hooks ------------------------------------------------------------
+    def _open(self) -> None:
+        self.fault = None
+        self._reset_state(None, None)
+
+    def _activate(self) -> None:
+        self._advance_to_wall_clock()     # simulate the limp arm up to now first
+        self._tau[:] = 0.0
+
+    def _deactivate(self) -> None:
+        self._advance_to_wall_clock()
+        self._tau[:] = 0.0
+
+    def _close(self) -> None:
+        self._tau[:] = 0.0
+        if self._viewer is not None:
+            try:
+                self._viewer.close()
+            finally:
+                self._viewer = None
+
+    # -- Backend real-time API --------------------------------------------------------
+    def read(self) -> JointState:
+        """Joint state (t [s] = simulation time, q [rad], dq [rad/s]); never raises.
+
+        In real-time mode this first simulates the periods elapsed on the wall
+        clock. After a fault it returns the last good state (status ``ERROR``).
+        """
+        if self._lifecycle is Lifecycle.CLOSED:
+            if self.fault is None:
+                self.fault = BackendFault("closed", "sim: read() on a closed backend; call open() first")
+            return self._state
+        if self.realtime and self.fault is None:
+            self._advance_to_wall_clock()
+        return self._state
+
+    def write(self, tau: np.ndarray) -> Status:
+        """Hold joint torques ``tau`` [N m], shape (7,), clipped to the motors' ctrlrange.
+
+        Lockstep: simulates one period. Real time: stores the torque for the
+        next ``read()``. Outside ``ACTIVE`` a zero torque is held instead. A
+        non-finite torque is refused (fault ``"bad_command"``, nothing applied).
+        """
+        if self.fault is not None:
+            return Status.ERROR
+        if self._lifecycle is Lifecycle.CLOSED:
+            self.fault = BackendFault("closed", "sim: write() on a closed backend; call open() first")
+            return Status.ERROR
+        if self._lifecycle is Lifecycle.ACTIVE:
+            try:
+                command = np.asarray(tau, dtype=float).reshape(N_JOINTS)
+            except (TypeError, ValueError):
+                self.fault = BackendFault("bad_command", f"sim: torque command must have shape "
+                                          f"({N_JOINTS},), got {np.shape(tau)}")
+                return Status.ERROR
+            if not np.all(np.isfinite(command)):
+                joint = int(np.flatnonzero(~np.isfinite(command))[0])
+                self.fault = BackendFault("bad_command", f"sim: non-finite torque command for "
+                                          f"{JOINT_NAMES[joint]}: {command[joint]!r}", joint)
+                return Status.ERROR
+            np.clip(command, self._ctrl_low, self._ctrl_high, out=self._tau)
+        else:
+            self._tau[:] = 0.0
+        if self.lockstep:
+            self._step_periods(1)
+        return self.read_status()
+
+    # -- simulation ---------------------------------------------------------------------
+    def _step_periods(self, periods: int) -> bool:
+        """Simulate ``periods`` control periods under the held torque; False on a fault."""
+        m, d = self._model, self._data
+        d.ctrl[self._ctrl_ids] = self._tau
+        for _ in range(periods):
+            mujoco.mj_step(m, d, nstep=self.n_substeps)
+            problem = self._monitor.check(d)
+            if problem is not None:
+                self._declare_unstable(problem)
+                return False
+            self._ticks += 1
+            # k * period exactly, instead of a sum of k * n_substeps rounded dt's
+            d.time = self._ticks * self.period
+            self._monitor.rearm_time(d)
+            self._capture()
+        self._stale = True
+        if self._viewer is not None and self._viewer.is_running():
+            self._viewer.sync()
+        return True
+
+    def _advance_to_wall_clock(self) -> None:
+        if not self.realtime or self.fault is not None or self._lifecycle is Lifecycle.CLOSED:
+            return
+        due = int((time.monotonic() - self._wall_start) / self.period) - self._ticks
+        if due <= 0:
+            return
+        limit = max(1, int(MAX_CATCH_UP / self.period))
+        if due > limit:
+            # drop the wall time the simulation could not keep up with
+            self._overruns += 1
+            self._wall_start += (due - limit) * self.period
+            due = limit
+        self._step_periods(due)
+
+    def _capture(self) -> None:
+        d, s = self._data, self._state
+        s.t = float(d.time)
+        np.take(d.qpos, self._qpos_adr, out=s.q)
+        np.take(d.qvel, self._qvel_adr, out=s.dq)
+
+    def _declare_unstable(self, problem: str) -> None:
+        t = self._ticks * self.period
+        self.fault = BackendFault(
+            "unstable",
+            f"sim: the simulation went unstable after t = {t:.4f} s ({problem}; physics_dt = "
+            f"{self.physics_dt:g} s, {self.n_substeps} substeps per {self.period:g} s period). "
+            f"The last good state is kept; call reset(). Hint: raise armature/damping of the "
+            f"light bodies or lower physics_dt.")
+        # the reported state stays the last good one; never the reset state
+
+    def _reset_state(self, q: np.ndarray | None, dq: np.ndarray | None) -> None:
+        m, d = self._model, self._data
+        mujoco.mj_resetData(m, d)
+        if q is None:
+            q = np.asarray(m.qpos0[self._qpos_adr], dtype=float)
+            if self._seeded and self.initial_noise > 0.0:
+                q = q + self._rng.normal(0.0, self.initial_noise, N_JOINTS)
+        d.qpos[self._qpos_adr] = np.asarray(q, dtype=float).reshape(N_JOINTS)
+        if dq is not None:
+            d.qvel[self._qvel_adr] = np.asarray(dq, dtype=float).reshape(N_JOINTS)
+        mujoco.mj_forward(m, d)
+        self._tau[:] = 0.0
+        self._ticks = 0
+        self._wall_start = time.monotonic()
+        self._monitor.rearm(d)
+        self._stale = False
+        self._capture()
+
+    # -- simulation-only API (tasks, rendering, tests) -------------------------------
+    @property
+    def model(self) -> mujoco.MjModel:
+        """The compiled scene (sim only). Its ``opt.timestep`` is :attr:`physics_dt`."""
+        return self._model
+
+    @property
+    def data(self) -> mujoco.MjData:
+        """The simulation state (sim only), with positions, velocities and frames
+        of all bodies consistent with the current ``qpos``/``qvel``
+        (``mj_forward`` is rerun lazily after stepping: ``mj_step`` leaves the
+        derived quantities one physics step behind the state)."""
+        if self._stale:
+            mujoco.mj_forward(self._model, self._data)
+            self._stale = False
+        return self._data
+
+    @property
+    def time(self) -> float:
+        """Simulation time [s] (sim only)."""
+        return float(self._data.time)
+
+    def reset(self, q: np.ndarray | None = None, dq: np.ndarray | None = None) -> JointState:
+        """Restart the simulation at arm state (q, dq) (sim only).
+
+        Everything else (string, ball, applied wrenches) returns to the scene's
+        initial state (``mj_resetData``), time to zero, and a fault is cleared.
+        Allowed in ``OPEN`` and ``ACTIVE``; a held torque is dropped.
+
+        Parameters
+        ----------
+        q, dq : ndarray, shape (7,), optional
+            Joint positions [rad] (default the scene's ``qpos0``) and velocities
+            [rad/s] (default zero).
+
+        Returns
+        -------
+        JointState
+            The new state (the backend's reused instance).
+        """
+        if self._lifecycle is Lifecycle.CLOSED:
+            raise LifecycleError("sim: reset() before open()")
+        self.fault = None
+        self._reset_state(q, dq)
+        return self._state
+
+    def _id(self, kind: mujoco.mjtObj, name: str) -> int:
+        oid = mujoco.mj_name2id(self._model, kind, name)
+        if oid < 0:
+            label = "body" if kind == mujoco.mjtObj.mjOBJ_BODY else "site"
+            raise KeyError(f"sim scene {self.scene_name!r} has no {label} {name!r}")
+        return oid
+
+    def body_position(self, name: str) -> np.ndarray:
+        """World position [m] of body ``name``'s frame, shape (3,) (sim only)."""
+        return self.data.xpos[self._id(mujoco.mjtObj.mjOBJ_BODY, name)].copy()
+
+    def site_position(self, name: str) -> np.ndarray:
+        """World position [m] of site ``name``, shape (3,) (sim only)."""
+        return self.data.site_xpos[self._id(mujoco.mjtObj.mjOBJ_SITE, name)].copy()
+
+    def body_velocity(self, name: str) -> np.ndarray:
+        """World linear velocity [m/s] of body ``name``'s frame origin, shape (3,) (sim only)."""
+        velocity = np.zeros(6)   # (angular, linear), world-aligned
+        mujoco.mj_objectVelocity(self._model, self.data, mujoco.mjtObj.mjOBJ_BODY,
+                                 self._id(mujoco.mjtObj.mjOBJ_BODY, name), velocity, 0)
+        return velocity[3:].copy()
+
+    def apply_wrench(self, body: str, force: np.ndarray, torque: np.ndarray | None = None,
+                     point: np.ndarray | None = None) -> None:
+        """Push body ``body`` with a world force [N] and torque [N m] (sim only).
+
+        The wrench acts at ``point`` (world [m], default the body's centre of
+        mass) and is held until changed or :meth:`clear_wrenches`; MuJoCo
+        applies it at the COM, so ``torque + (point - com) x force`` is stored
+        in ``xfrc_applied``.
+        """
+        bid = self._id(mujoco.mjtObj.mjOBJ_BODY, body)
+        f = np.asarray(force, dtype=float).reshape(3)
+        t = np.zeros(3) if torque is None else np.asarray(torque, dtype=float).reshape(3)
+        if point is not None:
+            t = t + np.cross(np.asarray(point, dtype=float).reshape(3) - self.data.xipos[bid], f)
+        self._data.xfrc_applied[bid, :3] = f
+        self._data.xfrc_applied[bid, 3:] = t
+
+    def clear_wrenches(self) -> None:
+        """Remove all wrenches set by :meth:`apply_wrench` (sim only)."""
+        self._data.xfrc_applied[:] = 0.0
+
+    def ball_position(self) -> np.ndarray | None:
+        """World position [m] of the body or site named ``"ball"``, else ``None``."""
+        if mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, BALL_NAME) >= 0:
+            return self.body_position(BALL_NAME)
+        if mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_SITE, BALL_NAME) >= 0:
+            return self.site_position(BALL_NAME)
+        return None
+
+    def open_viewer(self) -> Any:
+        """Open MuJoCo's passive viewer on this simulation (sim only; needs a display).
+
+        The viewer is synced after every simulated period and closed by
+        :meth:`close`. Returns the viewer handle.
+
+        Raises
+        ------
+        BackendError
+            No display (``DISPLAY``/``WAYLAND_DISPLAY`` unset) or the viewer failed.
+        """
+        if self._lifecycle is Lifecycle.CLOSED:
+            raise LifecycleError("sim: open_viewer() before open()")
+        if self._viewer is not None:
+            return self._viewer
+        if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY")
+                                                     or os.environ.get("WAYLAND_DISPLAY")):
+            raise BackendError("sim: no display for the viewer (DISPLAY and WAYLAND_DISPLAY are "
+                               "unset); render offscreen with MUJOCO_GL=egl instead")
+        try:
+            import mujoco.viewer
+            self._viewer = mujoco.viewer.launch_passive(self._model, self._data)
+        except Exception as err:  # GLFW/GL failures come as assorted exception types
+            raise BackendError(f"sim: could not open the MuJoCo viewer: {err}") from err
+        return self._viewer
+
+    def describe(self) -> dict[str, Any]:
+        info = super().describe()
+        info.update(scene=self.scene_name, physics_dt_s=self.physics_dt,
+                    n_substeps=self.n_substeps, realtime=self.realtime,
+                    sim_time_s=self.time, nq=int(self._model.nq), nv=int(self._model.nv))
+        if self.realtime:
+            info["overruns"] = self._overruns
+        if self.fault is not None:
+            info["fault"] = self.fault.kind
+        return info
