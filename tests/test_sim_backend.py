@@ -13,7 +13,8 @@ from drivers.sim.scene import MAX_AUTO_PHYSICS_DT
 from wamctl import backend as backend_module
 from wamctl.backend import Lifecycle, Status, create_backend
 from wamctl.dynamics import ArmDynamics
-from wamctl.errors import BackendError, BackendNotAvailableError, LifecycleError
+from wamctl.errors import (BackendError, BackendNotAvailableError, LifecycleError,
+                           SimulationUnstableError)
 from wamctl.model import WAM7_XML
 from wamctl.robot import JOINT_LOWER, JOINT_UPPER, N_JOINTS, START, TORQUE_LIMIT
 
@@ -286,8 +287,21 @@ def test_realtime_simulation_time_follows_the_wall_clock():
             time.sleep(0.005)
         elapsed_sim = sim.read().t - t0_sim
         elapsed_wall = time.monotonic() - t0_wall
-        assert 0.7 < elapsed_sim / elapsed_wall < 1.1
+        # never ahead of the wall clock; behind it only by scheduling noise
+        assert 0.5 < elapsed_sim / elapsed_wall <= 1.0 + sim.period / elapsed_wall
         assert sim.read().t == pytest.approx(round(sim.read().t / sim.period) * sim.period)
+
+
+def test_realtime_holds_the_last_torque_between_writes():
+    with MujocoBackend(realtime=True, scene=arm_spec(disable_contacts=True)) as sim:
+        sim.reset(START)
+        sim.activate()
+        tau = np.zeros(N_JOINTS)
+        tau[6] = TORQUE_LIMIT[6]                    # spin the wrist, written once
+        sim.write(tau)
+        q0 = sim.read().q[6]
+        time.sleep(0.05)
+        assert sim.read().q[6] > q0 + 0.01
 
 
 # -- scenes and the task-facing API -----------------------------------------------------
@@ -330,6 +344,45 @@ def test_ball_position_is_none_without_a_ball_and_tracks_a_ball():
         # free fall from rest: z = 1 - g t^2 / 2 to first order in the Euler step
         assert sim.ball_position()[2] == pytest.approx(1.0 - 9.81 * t * t / 2, abs=2e-3)
         assert sim.read().q.shape == (N_JOINTS,)
+
+
+def ball_on_the_floor_scene() -> mujoco.MjSpec:
+    from drivers.sim import STAND_SCENE
+    spec = mujoco.MjSpec.from_file(str(STAND_SCENE))
+    ball = spec.worldbody.add_body(name="ball", pos=[0.5, 0.1, -0.6])
+    ball.add_freejoint()
+    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.03, 0, 0], mass=0.05,
+                  contype=1, conaffinity=1)
+    return spec
+
+
+def test_looking_at_the_scene_does_not_change_the_trajectory():
+    """Task queries rerun mj_forward lazily; with contacts (a ball bouncing on the
+    floor) that must not perturb the simulation."""
+    def final_state(look: bool) -> tuple[np.ndarray, np.ndarray]:
+        with MujocoBackend(scene=ball_on_the_floor_scene()) as sim:
+            sim.reset(np.array([0.3, 1.9, 0.0, 0.0, 0.0, 0.0, 0.0]))
+            touching = 0
+            for _ in range(400):
+                sim.write(np.zeros(N_JOINTS))
+                if look:
+                    sim.body_velocity("link7")
+                    touching += sim.data.ncon > 0
+            if look:
+                assert touching > 100               # the ball did land
+            return sim.read().q.copy(), sim.ball_position()
+    (q_blind, ball_blind), (q_look, ball_look) = final_state(False), final_state(True)
+    assert np.array_equal(q_blind, q_look) and np.array_equal(ball_blind, ball_look)
+
+
+def test_seeded_initial_pose_is_reproducible():
+    def start(seed):
+        with MujocoBackend(seed=seed, initial_noise=0.01) as sim:
+            return sim.read().q.copy()
+    assert np.array_equal(start(4), start(4))
+    assert not np.array_equal(start(4), start(5))
+    with MujocoBackend(initial_noise=0.01) as sim:     # no seed: exactly qpos0
+        assert np.array_equal(sim.read().q, np.zeros(N_JOINTS))
 
 
 def test_describe_names_the_scene_and_the_physics_step():
@@ -380,6 +433,10 @@ def test_an_unstable_scene_is_detected_and_the_reset_state_never_reported(tmp_pa
         assert after.t == good.t and np.array_equal(after.q, good.q)
         assert np.array_equal(after.dq, good.dq)
         assert sim.write(np.zeros(N_JOINTS)) is Status.ERROR          # sticky until reset
+        sim.deactivate()
+        with pytest.raises(SimulationUnstableError, match="until reset"):
+            sim.activate()
+        assert sim.fault.kind == "unstable" and not sim.is_active
         sim.reset(START)
         assert sim.fault is None and sim.read_status() is Status.OK
         assert sim.read().t == 0.0 and np.array_equal(sim.read().q, START)

@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 
 from wamctl.backend import Backend, BackendFault, JointState, Lifecycle, Status
-from wamctl.errors import BackendError, LifecycleError
+from wamctl.errors import BackendError, LifecycleError, SimulationUnstableError
 from wamctl.robot import JOINT_NAMES, N_JOINTS
 
 from .scene import SceneLike, choose_physics_dt, load_scene
@@ -114,6 +114,7 @@ class MujocoBackend(Backend):
         self._overruns = 0
         self._stale = False                   # data's derived quantities lag qpos/qvel
         self._viewer: Any = None
+        self._unstable: BackendFault | None = None   # survives activate(); only reset() clears it
 
     # -- scene checks ------------------------------------------------------------
     @staticmethod
@@ -149,10 +150,15 @@ class MujocoBackend(Backend):
 
     # -- lifecycle hooks ------------------------------------------------------------
     def _open(self) -> None:
-        self.fault = None
+        self.fault = self._unstable = None
         self._reset_state(None, None)
 
     def _activate(self) -> None:
+        if self._unstable is not None:
+            # the base class cleared the fault, but the data hold MuJoCo's reset state
+            self.fault = self._unstable
+            raise SimulationUnstableError(
+                f"{self._unstable.message} (activate() refused until reset())")
         self._advance_to_wall_clock()     # simulate the limp arm up to now first
         self._tau[:] = 0.0
 
@@ -257,7 +263,7 @@ class MujocoBackend(Backend):
 
     def _declare_unstable(self, problem: str) -> None:
         t = self._ticks * self.period
-        self.fault = BackendFault(
+        self.fault = self._unstable = BackendFault(
             "unstable",
             f"sim: the simulation went unstable after t = {t:.4f} s ({problem}; physics_dt = "
             f"{self.physics_dt:g} s, {self.n_substeps} substeps per {self.period:g} s period). "
@@ -325,7 +331,7 @@ class MujocoBackend(Backend):
         """
         if self._lifecycle is Lifecycle.CLOSED:
             raise LifecycleError("sim: reset() before open()")
-        self.fault = None
+        self.fault = self._unstable = None
         self._reset_state(q, dq)
         return self._state
 
