@@ -107,7 +107,6 @@ class MujocoBackend(Backend):
         self.initial_noise = float(initial_noise)
         self._monitor = InstabilityMonitor(self._model)
         self._state = JointState()
-        self._good_time = 0.0
         self._tau = np.zeros(N_JOINTS)        # torque held by the zero-order hold
         self._ticks = 0                       # control periods simulated since reset
         self._wall_start = 0.0                # realtime: monotonic time at tick 0
@@ -225,6 +224,7 @@ class MujocoBackend(Backend):
         """Simulate ``periods`` control periods under the held torque; False on a fault."""
         m, d = self._model, self._data
         d.ctrl[self._ctrl_ids] = self._tau
+        self._stale = True
         for _ in range(periods):
             mujoco.mj_step(m, d, nstep=self.n_substeps)
             problem = self._monitor.check(d)
@@ -236,7 +236,6 @@ class MujocoBackend(Backend):
             d.time = self._ticks * self.period
             self._monitor.rearm_time(d)
             self._capture()
-        self._stale = True
         if self._viewer is not None and self._viewer.is_running():
             self._viewer.sync()
         return True
