@@ -105,9 +105,12 @@ class MujocoBackend(Backend):
         self._rng = np.random.default_rng(seed)
         self._seeded = seed is not None
         self.initial_noise = float(initial_noise)
-        self._monitor = InstabilityMonitor(self._model)
+        self._monitor = InstabilityMonitor(self._model, self._data)
+        # live views (MjData's buffers never move): no per-tick attribute lookups
+        self._qpos, self._qvel = self._data.qpos, self._data.qvel
         self._state = JointState()
         self._tau = np.zeros(N_JOINTS)        # torque held by the zero-order hold
+        self._finite = np.zeros(N_JOINTS, dtype=bool)
         self._ticks = 0                       # control periods simulated since reset
         self._wall_start = 0.0                # realtime: monotonic time at tick 0
         self._overruns = 0
@@ -207,8 +210,9 @@ class MujocoBackend(Backend):
                 self.fault = BackendFault("bad_command", f"sim: torque command must have shape "
                                           f"({N_JOINTS},), got {np.shape(tau)}")
                 return Status.ERROR
-            if not np.all(np.isfinite(command)):
-                joint = int(np.flatnonzero(~np.isfinite(command))[0])
+            np.isfinite(command, out=self._finite)
+            if not self._finite.all():
+                joint = int(np.flatnonzero(~self._finite)[0])
                 self.fault = BackendFault("bad_command", f"sim: non-finite torque command for "
                                           f"{JOINT_NAMES[joint]}: {command[joint]!r}", joint)
                 return Status.ERROR
@@ -227,14 +231,14 @@ class MujocoBackend(Backend):
         self._stale = True
         for _ in range(periods):
             mujoco.mj_step(m, d, nstep=self.n_substeps)
-            problem = self._monitor.check(d)
+            problem = self._monitor.check()
             if problem is not None:
                 self._declare_unstable(problem)
                 return False
             self._ticks += 1
             # k * period exactly, instead of a sum of k * n_substeps rounded dt's
             d.time = self._ticks * self.period
-            self._monitor.rearm_time(d)
+            self._monitor.rearm_time()
             self._capture()
         if self._viewer is not None and self._viewer.is_running():
             self._viewer.sync()
@@ -255,10 +259,10 @@ class MujocoBackend(Backend):
         self._step_periods(due)
 
     def _capture(self) -> None:
-        d, s = self._data, self._state
-        s.t = float(d.time)
-        np.take(d.qpos, self._qpos_adr, out=s.q)
-        np.take(d.qvel, self._qvel_adr, out=s.dq)
+        s = self._state
+        s.t = self._data.time
+        np.take(self._qpos, self._qpos_adr, out=s.q)
+        np.take(self._qvel, self._qvel_adr, out=s.dq)
 
     def _declare_unstable(self, problem: str) -> None:
         t = self._ticks * self.period
@@ -284,7 +288,7 @@ class MujocoBackend(Backend):
         self._tau[:] = 0.0
         self._ticks = 0
         self._wall_start = time.monotonic()
-        self._monitor.rearm(d)
+        self._monitor.rearm()
         self._stale = False
         self._capture()
 

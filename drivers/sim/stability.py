@@ -13,6 +13,8 @@ control period are
 """
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 
@@ -24,45 +26,55 @@ _WATCHED = (
 
 
 class InstabilityMonitor:
-    """Remembers MuJoCo's warning counters and reports what changed.
+    """Watches one :class:`mujoco.MjData` for the signs of a blow-up.
+
+    It runs after every control period, so it keeps live views of the warning
+    counters and state arrays (MjData's buffers never move) and has a fast
+    path: one dot product per array, finite unless an entry is NaN, Inf or
+    beyond 1e154 (which is a blow-up too).
 
     Parameters
     ----------
     model : mujoco.MjModel
         Used to name the degree of freedom that went bad.
+    data : mujoco.MjData
+        The simulation state to watch.
     """
 
-    def __init__(self, model: mujoco.MjModel) -> None:
+    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self._model = model
-        self._counts = np.zeros(len(_WATCHED), dtype=np.int64)
+        self._stats = [data.warning[warning] for warning, _ in _WATCHED]
+        self._arrays = (("qpos", data.qpos), ("qvel", data.qvel), ("qacc", data.qacc))
+        self._data = data
+        self._counts = [0] * len(_WATCHED)
         self._time = 0.0
+        self.rearm()
 
-    def rearm(self, data: mujoco.MjData) -> None:
+    def rearm(self) -> None:
         """Accept the current counters and time as the new baseline (after a reset)."""
-        for k, (warning, _) in enumerate(_WATCHED):
-            self._counts[k] = data.warning[warning].number
-        self._time = float(data.time)
+        self._counts = [stat.number for stat in self._stats]
+        self._time = float(self._data.time)
 
-    def rearm_time(self, data: mujoco.MjData) -> None:
+    def rearm_time(self) -> None:
         """Accept ``data.time`` as the new baseline (after the backend rewrote it)."""
-        self._time = float(data.time)
+        self._time = float(self._data.time)
 
-    def check(self, data: mujoco.MjData) -> str | None:
+    def check(self) -> str | None:
         """What went wrong since the last check, or ``None`` if the step was good."""
-        for k, (warning, what) in enumerate(_WATCHED):
-            stat = data.warning[warning]
+        for k, stat in enumerate(self._stats):
             if stat.number != self._counts[k]:
                 self._counts[k] = stat.number
-                return (f"MuJoCo reported a NaN, Inf or huge {what} at "
+                return (f"MuJoCo reported a NaN, Inf or huge {_WATCHED[k][1]} at "
                         f"{self._dof_name(int(stat.lastinfo))} and reset the simulation")
-        for name in ("qpos", "qvel", "qacc"):
-            values = getattr(data, name)
-            if not np.all(np.isfinite(values)):
-                bad = int(np.flatnonzero(~np.isfinite(values))[0])
-                return f"non-finite {name}[{bad}]"
-        if data.time < self._time:
-            return f"simulation time ran backwards ({self._time:.6f} s -> {data.time:.6f} s)"
-        self._time = float(data.time)
+        for name, values in self._arrays:
+            if not math.isfinite(values @ values):
+                bad = np.flatnonzero(~np.isfinite(values))
+                where = f"{name}[{int(bad[0])}]" if bad.size else f"a huge value in {name}"
+                return f"non-finite {where}" if bad.size else where
+        time = self._data.time
+        if time < self._time:
+            return f"simulation time ran backwards ({self._time:.6f} s -> {time:.6f} s)"
+        self._time = time
         return None
 
     def _dof_name(self, dof: int) -> str:
