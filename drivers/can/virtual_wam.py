@@ -375,6 +375,7 @@ class VirtualWam:
         self.pacing = pacing
         self.transmission = p.WAM7_TRANSMISSION
         self.stats = EmulatorStatistics()
+        self._counts_now: np.ndarray | None = None
         cts = cts or (DEFAULT_CTS,) * N_JOINTS
         status = p.PuckStatus.READY if awake else p.PuckStatus.RESET
         self.pucks: dict[int, VirtualMotorPuck] = {}
@@ -555,6 +556,7 @@ class VirtualWam:
     def handle(self, msg: can.Message) -> None:
         """React to one frame from the host (or anyone). Never raises on bad input."""
         self.stats.frames_received += 1
+        self._counts_now = None   # all pucks sample the encoders at the same instant
         if (msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id
                 or msg.arbitration_id > p.MAX_STANDARD_ID):
             self.stats.ignored += 1
@@ -714,8 +716,11 @@ class VirtualWam:
 
     # -- physics -------------------------------------------------------------------------
     def _true_counts(self) -> np.ndarray:
-        theta_m = self.transmission.joint_to_motor_position(self.physics.joint_positions())
-        return p.radians_to_counts(theta_m, [puck.cts for puck in self.pucks.values()])
+        """Motor encoder counts of the arm's pose (before the pucks' offsets)."""
+        if self._counts_now is None:
+            theta_m = self.transmission.joint_to_motor_position(self.physics.joint_positions())
+            self._counts_now = p.radians_to_counts(theta_m, [puck.cts for puck in self.pucks.values()])
+        return self._counts_now
 
     def joint_torques(self) -> tuple[np.ndarray, np.ndarray]:
         """(joint torques [N m] the pucks apply now, braked mask) from the puck commands."""
@@ -729,6 +734,7 @@ class VirtualWam:
         return self.transmission.motor_to_joint_torque(tau_motor), braked
 
     def _step(self) -> None:
+        self._counts_now = None
         tau, braked = self.joint_torques()
         if self.pacing == "clock" and time.monotonic() - self._last_torque_time > HOLD_TIMEOUT:
             tau = np.zeros(N_JOINTS)

@@ -1,0 +1,304 @@
+"""``wamctl emulate``: a virtual WAM (7 motor pucks + safety puck) on a CAN bus.
+
+Run it on one side of a bus and any CAN host on the other, e.g.::
+
+    tools/setup-can.sh vcan0                         # once, on Linux
+    wamctl emulate -i socketcan -c vcan0 --activate  # terminal 1
+    wamctl move home --backend can -i socketcan -c vcan0   # terminal 2
+
+Pendant: on a terminal, single keys: ``e`` E-stop, ``i`` Shift+Idle, ``a``
+Shift+Activate, ``s`` status, ``q`` quit. With stdin not a terminal (scripts,
+tests) one command per line: ``estop``, ``idle``, ``activate``, ``status``,
+``quit``, or any fault spec below.
+
+Faults (``--fault SPEC``, repeatable; ``@SECONDS`` delays it after start)::
+
+    silent:PUCK            puck 1..7 or 10 stops answering
+    answer:PUCK            ... answers again
+    late:PUCK:MS           puck's position replies are sent MS milliseconds late
+    garbage:RATE           RATE random garbage frames per second from then on
+    error_frame            one error frame (protocol violation)
+    bus_off                a bus-off error frame, then silence
+    estop | idle | activate   pendant buttons
+
+The physics is imported from the MuJoCo backend (``drivers.sim``): the
+emulator is a driver, reached through this command only.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import os
+import select
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from ..errors import ConfigError
+from .common import add_can_arguments, period_seconds, positive_float
+
+#: Keys of the pendant on a terminal.
+PENDANT_KEYS = {"e": "estop", "i": "idle", "a": "activate", "s": "status", "q": "quit"}
+BUTTONS = ("estop", "idle", "activate")
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One ``--fault`` entry: what, on which puck, with which argument, when."""
+
+    kind: str
+    puck: int | None = None
+    value: float | None = None
+    at: float = 0.0
+
+
+def parse_fault(text: str) -> FaultSpec:
+    """Parse ``KIND[:ARG[:ARG]][@SECONDS]`` (see the module docstring).
+
+    Raises
+    ------
+    argparse.ArgumentTypeError
+        Naming the spec and what is wrong with it.
+    """
+    spec, _, at_text = text.partition("@")
+    try:
+        at = float(at_text) if at_text else 0.0
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fault {text!r}: the time after @ must be seconds") from None
+    kind, *args = spec.split(":")
+    arity = {"silent": 1, "answer": 1, "late": 2, "garbage": 1, "error_frame": 0, "bus_off": 0,
+             "estop": 0, "idle": 0, "activate": 0}
+    if kind not in arity:
+        raise argparse.ArgumentTypeError(f"--fault {text!r}: unknown kind {kind!r}; choose one of "
+                                         f"{', '.join(arity)}")
+    if len(args) != arity[kind]:
+        raise argparse.ArgumentTypeError(f"--fault {text!r}: {kind} takes {arity[kind]} argument(s)")
+    try:
+        numbers = [float(a) for a in args]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--fault {text!r}: arguments must be numbers") from None
+    if kind in ("silent", "answer", "late"):
+        puck = int(numbers[0])
+        if puck not in (*range(1, 8), 10) or (kind == "late" and puck == 10):
+            raise argparse.ArgumentTypeError(f"--fault {text!r}: puck must be 1..7" +
+                                             ("" if kind == "late" else " or 10"))
+        value = numbers[1] / 1e3 if kind == "late" else None
+        return FaultSpec(kind, puck, value, at)
+    if kind == "garbage":
+        if numbers[0] <= 0:
+            raise argparse.ArgumentTypeError(f"--fault {text!r}: the rate must be > 0 frames/s")
+        return FaultSpec(kind, None, numbers[0], at)
+    return FaultSpec(kind, at=at)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "emulate", help="a virtual WAM on a CAN bus (pucks + safety puck, MuJoCo physics)",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_can_arguments(parser)
+    group = parser.add_argument_group("emulation")
+    group.add_argument("--scene", default=None,
+                       help="scene: a name (stand = default, ballcup), module:callable or an MJCF file")
+    group.add_argument("--period", type=period_seconds, default=0.002,
+                       help="simulated time per torque pair / clock tick [s] (default 0.002)")
+    group.add_argument("--pacing", choices=("torque", "clock"), default="torque",
+                       help="torque: one period per received torque pair (lockstep with the host, "
+                            "default); clock: the wall clock")
+    group.add_argument("--pose", choices=("home", "start"), default="home",
+                       help="where the arm rests at power-up (default home, as a parked WAM)")
+    group.add_argument("--zeroed", action="store_true",
+                       help="start zeroed (ZERO = 1, true counters) instead of a fresh power-up")
+    group.add_argument("--awake", action="store_true", help="start with the pucks READY, not in RESET")
+    group.add_argument("--activate", action="store_true",
+                       help="press Shift+Activate at start (for unattended runs)")
+    group.add_argument("--motor-firmware", type=int, default=None, metavar="VERS",
+                       help="motor puck firmware version (default 200)")
+    group.add_argument("--safety-firmware", type=int, default=None, metavar="VERS",
+                       help="safety puck firmware version (default 150)")
+    group.add_argument("--joint-encoders", action="store_true",
+                       help="pucks 1-4 report joint encoders (6-byte position replies)")
+    group.add_argument("--fault", type=parse_fault, action="append", default=[], metavar="SPEC",
+                       help="inject a fault, e.g. silent:3@5 or late:2:3@1 (see above); repeatable")
+    group.add_argument("--seconds", type=positive_float, default=None,
+                       help="stop after this many seconds (default: until q / Ctrl-C)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    # the emulator is a driver; the CLI reaches it by name, as backends are
+    try:
+        virtual_wam = importlib.import_module("drivers.can.virtual_wam")
+        can = importlib.import_module("can")
+    except ImportError as err:
+        raise ConfigError(f"the CAN emulator is not available: {err}", source="wamctl emulate") from err
+    options: dict[str, Any] = {}
+    if getattr(args, "bitrate", None) is not None:
+        options["bitrate"] = args.bitrate
+    interface, channel = getattr(args, "interface", None), getattr(args, "channel", None)
+    scene = virtual_wam.resolve_scene(args.scene)
+    robot = importlib.import_module("wamctl.robot")
+    q0 = robot.HOME if args.pose == "home" else robot.START
+    try:
+        bus = can.Bus(channel=channel, interface=interface, **options)
+    except (can.CanError, OSError, ValueError) as err:
+        raise ConfigError(f"cannot open the CAN bus: {err}. On Linux: tools/setup-can.sh vcan0",
+                          source="--interface/--channel", value=f"{interface}/{channel}") from err
+    try:
+        physics = virtual_wam.MujocoArm(scene=scene, period=args.period, q0=q0)
+    except (ValueError, FileNotFoundError, TypeError) as err:
+        bus.shutdown()
+        raise ConfigError(f"cannot simulate this scene: {err}", source="--scene",
+                          value=args.scene) from err
+    wam_options: dict[str, Any] = dict(pacing=args.pacing, zeroed=args.zeroed, awake=args.awake,
+                                       joint_encoders=args.joint_encoders,
+                                       ball_udp=getattr(args, "ball_udp", None))
+    if args.motor_firmware is not None:
+        wam_options["motor_firmware"] = args.motor_firmware
+    if args.safety_firmware is not None:
+        wam_options["safety_firmware"] = args.safety_firmware
+    wam = virtual_wam.VirtualWam(bus, physics, **wam_options)
+    session = _Session(wam, args.fault, args.seconds)
+    where = getattr(bus, "channel_info", f"{interface}/{channel}")
+    _say(f"virtual WAM on {where}: pucks 1-7 + safety puck 10, {args.pacing} pacing, scene "
+         f"{args.scene or 'stand'}, {'zeroed' if args.zeroed else 'not zeroed'}, pucks "
+         f"{'ready' if args.awake else 'in reset'}")
+    if interface == "virtual":
+        _say("note: the 'virtual' interface reaches only this process; use socketcan/vcan0 "
+             "to talk to another program")
+    try:
+        wam.start()
+        if args.activate:
+            wam.press("activate")
+        session.run()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        wam.stop()
+        physics.close()
+        bus.shutdown()
+    _say(json.dumps(wam.snapshot()["stats"]))
+    if wam.error is not None:
+        _say(f"the emulator stopped on an error: {wam.error!r}")
+        return 1
+    return 0
+
+
+def _say(message: str) -> None:
+    print(f"wamctl emulate: {message}", file=sys.stderr, flush=True)
+
+
+class _Session:
+    """The foreground: pendant input, timed faults, garbage injection, status."""
+
+    def __init__(self, wam: Any, faults: list[FaultSpec], seconds: float | None) -> None:
+        self.wam = wam
+        self.pending = sorted(faults, key=lambda f: f.at)
+        self.seconds = seconds
+        self.garbage_rate = 0.0
+        self._garbage_credit = 0.0
+        self._quit = False
+
+    def run(self) -> None:
+        tty = sys.stdin is not None and sys.stdin.isatty()
+        if tty:
+            _say("pendant keys: e = E-stop, i = Shift+Idle, a = Shift+Activate, s = status, q = quit")
+            with _cbreak(sys.stdin):
+                self._loop(tty=True)
+        else:
+            self._loop(tty=False)
+
+    def _loop(self, tty: bool) -> None:
+        start = last = time.monotonic()
+        stdin_open = sys.stdin is not None and not sys.stdin.closed
+        buffer = ""
+        while not self._quit:
+            now = time.monotonic()
+            elapsed = now - start
+            if self.seconds is not None and elapsed >= self.seconds:
+                return
+            while self.pending and self.pending[0].at <= elapsed:
+                self.apply(self.pending.pop(0))
+            if self.garbage_rate > 0:
+                self._garbage_credit += self.garbage_rate * (now - last)
+                burst = int(self._garbage_credit)
+                if burst:
+                    self.wam.send_garbage(burst)
+                    self._garbage_credit -= burst
+            last = now
+            if self.wam.error is not None:
+                return
+            if not stdin_open:
+                time.sleep(0.01)
+                continue
+            ready, _, _ = select.select([sys.stdin], [], [], 0.01)
+            if not ready:
+                continue
+            chunk = os.read(sys.stdin.fileno(), 256).decode(errors="replace")
+            if not chunk:
+                stdin_open = False    # EOF: keep emulating until --seconds or a signal
+                continue
+            if tty:
+                for key in chunk:
+                    command = PENDANT_KEYS.get(key.lower())
+                    if command:
+                        self.command(command)
+            else:
+                buffer += chunk
+                *lines, buffer = buffer.split("\n")
+                for line in lines:
+                    if line.strip():
+                        self.command(line.strip())
+
+    def command(self, text: str) -> None:
+        if text == "quit":
+            self._quit = True
+        elif text == "status":
+            snap = self.wam.snapshot()
+            _say(json.dumps({k: snap[k] for k in ("safety_mode", "zeroed", "t", "q")}))
+        else:
+            try:
+                self.apply(parse_fault(text))
+            except argparse.ArgumentTypeError as err:
+                _say(f"ignored: {err}")
+
+    def apply(self, fault: FaultSpec) -> None:
+        wam = self.wam
+        if fault.kind in BUTTONS:
+            mode = wam.press(fault.kind)
+            _say(f"pendant {fault.kind}: safety mode {mode.name}")
+        elif fault.kind in ("silent", "answer"):
+            wam.silence(fault.puck, fault.kind == "silent")
+            _say(f"puck {fault.puck} {'silent' if fault.kind == 'silent' else 'answers again'}")
+        elif fault.kind == "late":
+            wam.delay_replies(fault.puck, fault.value)
+            _say(f"puck {fault.puck} replies {1e3 * fault.value:g} ms late")
+        elif fault.kind == "garbage":
+            self.garbage_rate = fault.value
+            _say(f"sending {fault.value:g} garbage frames/s")
+        elif fault.kind == "error_frame":
+            wam.send_error_frame()
+            _say("sent an error frame")
+        elif fault.kind == "bus_off":
+            wam.bus_off()
+            _say("bus off: error frame sent, all pucks silent")
+
+
+class _cbreak:
+    """Single-key input on a terminal (restored on exit)."""
+
+    def __init__(self, stream: Any) -> None:
+        self.fd = stream.fileno()
+        self.saved: Any = None
+
+    def __enter__(self) -> "_cbreak":
+        import termios
+        import tty
+        self.saved = termios.tcgetattr(self.fd)
+        tty.setcbreak(self.fd)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import termios
+        termios.tcsetattr(self.fd, termios.TCSADRAIN, self.saved)
