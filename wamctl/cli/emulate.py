@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import io
 import json
 import os
 import select
@@ -201,17 +202,18 @@ class _Session:
         self._quit = False
 
     def run(self) -> None:
-        tty = sys.stdin is not None and sys.stdin.isatty()
+        stdin = _stdin_fd()
+        tty = stdin is not None and os.isatty(stdin)
         if tty:
             _say("pendant keys: e = E-stop, i = Shift+Idle, a = Shift+Activate, s = status, q = quit")
             with _cbreak(sys.stdin):
-                self._loop(tty=True)
+                self._loop(stdin, tty=True)
         else:
-            self._loop(tty=False)
+            self._loop(stdin, tty=False)
 
-    def _loop(self, tty: bool) -> None:
+    def _loop(self, stdin: int | None, tty: bool) -> None:
         start = last = time.monotonic()
-        stdin_open = sys.stdin is not None and not sys.stdin.closed
+        stdin_open = stdin is not None
         buffer = ""
         while not self._quit:
             now = time.monotonic()
@@ -232,10 +234,10 @@ class _Session:
             if not stdin_open:
                 time.sleep(0.01)
                 continue
-            ready, _, _ = select.select([sys.stdin], [], [], 0.01)
+            ready, _, _ = select.select([stdin], [], [], 0.01)
             if not ready:
                 continue
-            chunk = os.read(sys.stdin.fileno(), 256).decode(errors="replace")
+            chunk = os.read(stdin, 256).decode(errors="replace")
             if not chunk:
                 stdin_open = False    # EOF: keep emulating until --seconds or a signal
                 continue
@@ -283,6 +285,15 @@ class _Session:
         elif fault.kind == "bus_off":
             wam.bus_off()
             _say("bus off: error frame sent, all pucks silent")
+
+
+def _stdin_fd() -> int | None:
+    """The file descriptor of stdin, or None when there is none to read
+    (closed, or replaced by an object without one, as under a test runner)."""
+    try:
+        return sys.stdin.fileno() if sys.stdin is not None and not sys.stdin.closed else None
+    except (OSError, ValueError, io.UnsupportedOperation):
+        return None
 
 
 class _cbreak:

@@ -1,0 +1,334 @@
+"""The virtual WAM: MuJoCo physics behind the pucks, scenes, the puck side's robustness,
+the ``emulate`` command, and the ball's UDP stream."""
+from __future__ import annotations
+
+import argparse
+import socket
+import threading
+import time
+import uuid
+
+import can
+import mujoco
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from drivers.can import CanBackend, HeldArm, MujocoArm, VirtualWam
+from drivers.can import ball_udp
+from drivers.can import protocol as p
+from drivers.can.virtual_wam import resolve_scene
+from drivers.sim import STAND_SCENE, MujocoBackend
+from wamctl.backend import Status
+from wamctl.cli import emulate as emulate_cli
+from wamctl.dynamics import ArmDynamics
+from wamctl.errors import ConfigError
+from wamctl.robot import KD_SL, KP_SL, N_JOINTS, START
+
+OPTIONS = dict(zeroing="home", wake_time=0.02, reply_timeout=0.01, query_timeout=0.2,
+               probe_timeout=0.1, activate_timeout=2.0)
+
+
+@pytest.fixture(autouse=True)
+def _mujoco_log_in_tmp(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def virtual_pair() -> tuple[can.BusABC, can.BusABC]:
+    channel = f"emu-test-{uuid.uuid4().hex}"
+    return can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+
+
+# -- physics behind the pucks ---------------------------------------------------------------
+def test_the_emulated_arm_moves_as_the_sim_does():
+    """The same control law through CAN (counts, puck units, transmission) and directly
+    on MuJoCo: the trajectories agree to the quantisation of counts and torques."""
+    dynamics = ArmDynamics()
+    wam_bus, host_bus = virtual_pair()
+    physics = MujocoArm(q0=START)
+    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True).start()
+    backend = CanBackend(bus=host_bus, **OPTIONS)
+    sim = MujocoBackend()
+    try:
+        backend.open()
+        wam.press("activate")
+        backend.activate()
+        sim.open()
+        sim.reset(START)
+        sim.activate()
+        worst = 0.0
+        for k in range(300):
+            wave = 0.5 * np.sin(2 * np.pi * 2.0 * k * 0.002)     # something to follow
+            for robot in (backend, sim):
+                state = robot.read()
+                tau = dynamics.gravity(state.q) + KP_SL * (START - state.q) + wave
+                assert robot.write(tau) is Status.OK, robot.fault
+            worst = max(worst, float(np.abs(backend.read().q - sim.read().q).max()))
+        # sim moved (the wave is felt) while both stayed together
+        assert np.abs(sim.read().q - START).max() > 5 * 2 * np.pi / 4096 / 42
+        assert worst < 5e-3, worst
+        assert wam.stats.torque_pairs >= 300 and wam.stats.physics_error is None
+    finally:
+        backend.close()
+        sim.close()
+        wam.stop()
+        physics.close()
+        wam_bus.shutdown()
+        host_bus.shutdown()
+
+
+def test_idle_pucks_brake_the_arm():
+    """Without torque an idle arm sinks under gravity, but far slower than a free one."""
+    free = MujocoBackend()
+    free.open()
+    free.reset(START)
+    braked = MujocoArm(q0=START)
+    for _ in range(100):
+        free.write(np.zeros(N_JOINTS))
+        braked.step(np.zeros(N_JOINTS), np.ones(N_JOINTS, dtype=bool))
+    fell = np.abs(free.read().q - START).max()
+    sank = np.abs(braked.joint_positions() - START).max()
+    assert 0 < sank < 0.25 * fell
+    free.close()
+    braked.close()
+
+
+# -- scenes ---------------------------------------------------------------------------------
+def test_scene_resolution(tmp_path):
+    assert resolve_scene(None) is None and resolve_scene("stand") is None
+    assert resolve_scene(str(STAND_SCENE)) == str(STAND_SCENE)
+    assert isinstance(resolve_scene(f"{__name__}:ball_scene"), mujoco.MjSpec)   # module:callable
+    with pytest.raises(ConfigError, match="--scene.*no such MJCF file"):
+        resolve_scene(str(tmp_path / "missing.xml"))
+    with pytest.raises(ConfigError, match="--scene.*not a scene name"):
+        resolve_scene("no-such-scene")
+    with pytest.raises(ConfigError, match="cannot load the scene factory"):
+        resolve_scene("no_such_module:build")
+
+
+# -- the puck side --------------------------------------------------------------------------
+frames = st.builds(
+    lambda can_id, extended, remote, error, data: can.Message(
+        arbitration_id=can_id & (0x1FFFFFFF if extended else 0x7FF), is_extended_id=extended,
+        is_remote_frame=remote, is_error_frame=error, data=b"" if remote else data),
+    st.integers(0, 0x1FFFFFFF), st.booleans(), st.booleans(), st.booleans(), st.binary(max_size=8))
+
+
+class _Sink(can.BusABC):
+    """A bus that keeps what is sent (the puck side under fuzzing needs no peer)."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="sink")
+        self.sent: list[can.Message] = []
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout: float | None):
+        return None, False
+
+    def shutdown(self) -> None:
+        super().shutdown()
+
+
+@settings(max_examples=500, deadline=None, derandomize=True)
+@given(st.lists(frames, max_size=40), st.booleans())
+def test_the_pucks_survive_anything_the_host_sends(messages, awake):
+    bus = _Sink()
+    wam = VirtualWam(bus, HeldArm(), awake=awake)
+    for message in messages:
+        wam.handle(message)
+    for sent in bus.sent:       # whatever the pucks answered is well-formed and theirs
+        source, group, to_group = p.decode_id(sent.arbitration_id)
+        assert to_group and group in (p.Group.POSITION_REPLY, p.Group.PROPERTY_REPLY)
+        assert source in (*p.WAM_PUCK_IDS, p.SAFETY_PUCK_ID)
+    bus.shutdown()
+
+
+@pytest.mark.parametrize("firmware,hold,en", [(100, 94, 77), (200, 77, 94)])
+def test_the_pucks_answer_by_their_firmwares_table(firmware, hold, en):
+    bus = _Sink()
+    wam = VirtualWam(bus, HeldArm(), awake=True, motor_firmware=firmware)
+    wam.pucks[1].extra.update(HOLD=11, EN=22)
+    for prop in (hold, en):
+        wam.handle(can.Message(arbitration_id=1, data=p.encode_get(prop), is_extended_id=False))
+    values = [p.decode_property(m.data) for m in bus.sent]
+    assert values == [(hold, 11), (en, 22)]
+    bus.shutdown()
+
+
+def test_a_puck_in_reset_answers_only_its_monitor():
+    bus = _Sink()
+    wam = VirtualWam(bus, HeldArm())          # power-up: pucks in RESET
+    for prop in (p.COMMON_PROPERTIES["STAT"], p.motor_properties(200)["CTS"], 48):
+        wam.handle(can.Message(arbitration_id=2, data=p.encode_get(prop), is_extended_id=False))
+    assert [p.decode_property(m.data) for m in bus.sent] == [(5, p.PuckStatus.RESET)]
+    bus.shutdown()
+
+
+def test_software_cannot_promote_the_safety_mode():
+    bus = _Sink()
+    wam = VirtualWam(bus, HeldArm(), safety_mode=p.SafetyMode.IDLE)
+    mode_set = can.Message(arbitration_id=p.SAFETY_PUCK_ID, is_extended_id=False,
+                           data=p.encode_set(8, p.SafetyMode.ACTIVE))
+    wam.handle(mode_set)
+    assert wam.safety.mode is p.SafetyMode.IDLE
+    wam.press("activate")
+    wam.handle(can.Message(arbitration_id=p.SAFETY_PUCK_ID, is_extended_id=False,
+                           data=p.encode_set(8, p.SafetyMode.IDLE)))
+    assert wam.safety.mode is p.SafetyMode.IDLE
+    bus.shutdown()
+
+
+# -- the emulate command --------------------------------------------------------------------
+def test_parse_fault_specs():
+    assert emulate_cli.parse_fault("silent:3@2.5") == emulate_cli.FaultSpec("silent", 3, None, 2.5)
+    assert emulate_cli.parse_fault("late:2:4") == emulate_cli.FaultSpec("late", 2, 0.004, 0.0)
+    assert emulate_cli.parse_fault("estop").kind == "estop"
+    for bad, match in [("late:10:3", "1..7"), ("silent", "takes 1"), ("melt", "unknown kind"),
+                       ("garbage:-1", "> 0"), ("idle@soon", "seconds")]:
+        with pytest.raises(argparse.ArgumentTypeError, match=match):
+            emulate_cli.parse_fault(bad)
+
+
+def test_emulate_command_serves_a_backend_and_applies_timed_faults():
+    channel = f"emulate-cli-{uuid.uuid4().hex}"
+    parser = argparse.ArgumentParser()
+    sub = parser.add_subparsers()
+    emulate_cli.register(sub)
+    args = parser.parse_args(["emulate", "-i", "virtual", "-c", channel, "--activate",
+                              "--seconds", "4", "--fault", "silent:4@1.5"])
+    result: list[int] = []
+    thread = threading.Thread(target=lambda: result.append(args.func(args)), daemon=True)
+    thread.start()
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    backend = CanBackend(bus=host_bus, **OPTIONS)
+    try:
+        deadline = time.monotonic() + 3.0
+        while True:   # the command needs a moment to build its scene
+            try:
+                backend.open()
+                break
+            except Exception:
+                assert time.monotonic() < deadline
+                time.sleep(0.05)
+        backend.activate()
+        status = Status.OK
+        while status is Status.OK and time.monotonic() < deadline + 2.0:
+            state = backend.read()
+            status = backend.read_status()
+            if status is Status.OK:
+                status = backend.write(-KD_SL * state.dq)
+            time.sleep(0.002)
+        assert backend.fault is not None and backend.fault.kind == "puck_silent"
+        assert backend.fault.joint == 3
+    finally:
+        backend.close()
+        thread.join(timeout=10)
+        host_bus.shutdown()
+    assert result == [0]
+
+
+# -- the ball's UDP stream ------------------------------------------------------------------
+positions = st.lists(st.floats(-10, 10), min_size=3, max_size=3)
+
+
+@given(st.integers(0, 2**32 - 1), st.floats(0, 1e6), positions)
+def test_ball_datagram_round_trip(seq, t, position):
+    decoded = ball_udp.decode_ball(ball_udp.encode_ball(seq, t, np.array(position)))
+    assert decoded is not None
+    assert decoded[0] == seq and decoded[1] == t and decoded[2].tolist() == position
+
+
+def test_invalid_ball_datagrams_are_refused():
+    good = ball_udp.encode_ball(1, 0.5, np.zeros(3))
+    assert ball_udp.decode_ball(good[:-1]) is None
+    assert ball_udp.decode_ball(b"XXXX" + good[4:]) is None
+    assert ball_udp.decode_ball(ball_udp.encode_ball(1, 0.5, np.array([0, np.nan, 0]))) is None
+
+
+def test_ball_addresses_stay_on_loopback():
+    assert ball_udp.parse_address(None) == ("127.0.0.1", 50555)
+    assert ball_udp.parse_address("127.0.0.1:6000") == ("127.0.0.1", 6000)
+    for bad, match in [("10.0.0.5:6000", "loopback only"), ("127.0.0.1", "HOST:PORT"),
+                       ("127.0.0.1:0", "1..65535"), ("127.0.0.1:x", "integer")]:
+        with pytest.raises(ConfigError, match=f"--ball-udp.*{match}"):
+            ball_udp.parse_address(bad)
+    assert ball_udp.parse_address("10.0.0.5:6000", allow_remote=True) == ("10.0.0.5", 6000)
+
+
+def test_ball_source_keeps_the_newest_and_forgets_stale_positions():
+    address = f"127.0.0.1:{free_udp_port()}"
+    source = ball_udp.BallPositionSource(address, max_age=0.2)
+    sender = ball_udp.BallPositionSender(address)
+    try:
+        assert source.latest() is None
+        for k in range(5):
+            sender.send(0.01 * k, np.array([k, 2.0 * k, 3.0]))
+        sender._seq += 3                                     # three datagrams lost on the way
+        sender.send(1.0, np.array([9.0, 9.0, 9.0]))
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.sendto(b"garbage", ball_udp.parse_address(address))
+        def all_arrived() -> bool:
+            latest = source.latest()      # the source reads its socket only when asked
+            return latest is not None and source.stats.received == 6 and source.stats.invalid == 1
+
+        assert wait_until(all_arrived)
+        np.testing.assert_array_equal(source.latest(), [9.0, 9.0, 9.0])
+        assert source.stats.gaps == 1 and source.sender_time == 1.0
+        time.sleep(0.25)
+        assert source.latest() is None
+        with pytest.raises(ConfigError, match="--ball-udp.*cannot listen"):
+            ball_udp.BallPositionSource(address)             # the port is taken
+    finally:
+        sender.close()
+        source.close()
+
+
+def wait_until(condition, timeout: float = 1.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return True
+        time.sleep(0.005)
+    return condition()
+
+
+def ball_scene() -> mujoco.MjSpec:
+    spec = mujoco.MjSpec.from_file(str(STAND_SCENE))
+    ball = spec.worldbody.add_body(name="ball", pos=[0.6, 0.0, 0.5])
+    ball.add_freejoint()
+    ball.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[0.02, 0, 0], mass=0.01)
+    return spec
+
+
+def test_the_virtual_wam_publishes_the_simulated_ball_to_the_backend():
+    address = f"127.0.0.1:{free_udp_port()}"
+    wam_bus, host_bus = virtual_pair()
+    physics = MujocoArm(scene=ball_scene(), q0=START)
+    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address).start()
+    backend = CanBackend(bus=host_bus, ball_udp=address, **OPTIONS)
+    try:
+        backend.open()
+        assert backend.ball_position() is None            # nothing simulated yet
+        for _ in range(50):                               # the ball falls for 0.1 s
+            backend.read()
+            backend.write(np.zeros(N_JOINTS))
+        assert wait_until(lambda: wam.stats.steps == 50 and backend.ball_position() is not None)
+        time.sleep(0.02)
+        received = backend.ball_position()
+        np.testing.assert_allclose(received, physics.ball_position(), atol=1e-12)
+        assert received[2] < 0.5 - 0.5 * 9.81 * 0.09 ** 2   # it fell
+    finally:
+        backend.close()
+        wam.stop()
+        physics.close()
+        wam_bus.shutdown()
+        host_bus.shutdown()
