@@ -211,7 +211,7 @@ class HeldArm:
 #: (None, an MJCF path, an MjSpec or an MjModel). ``stand`` is the default.
 SCENES: dict[str, str | None] = {
     "stand": None,
-    "ballcup": "tasks.ballcup:build_scene",
+    "ballcup": "tasks.ballcup.scene:build_spec",
 }
 
 
