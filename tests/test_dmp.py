@@ -229,3 +229,16 @@ def test_bad_rollout_and_imitation_inputs_name_themselves():
         DMP.imitate(t, np.ones_like(q))
     with pytest.raises(ValueError, match="tick"):
         dmp.stepper().at(-1)
+
+
+def test_goals_in_theta_move_the_attractor():
+    rng = np.random.default_rng(8)
+    dmp = DMP(2, 6, duration=0.5, dt=0.002, weights=rng.normal(size=(2, 6)), amplitude=[0.5, -0.3])
+    goal = np.array([0.4, -0.9])
+    p = np.concatenate([dmp.weights.ravel(), goal])
+    np.testing.assert_array_equal(dmp.rollout(params=p, include_goal=True).q, dmp.replace(goal=goal).rollout().q)
+    # a constant goal perturbation per step is the same as perturbing the goal itself
+    eps = np.zeros((dmp.n_steps, dmp.n_params(True)))
+    eps[:, -2:] = [0.1, 0.2]
+    np.testing.assert_allclose(dmp.rollout(params=p, eps_t=eps, include_goal=True).q,
+                               dmp.replace(goal=goal + [0.1, 0.2]).rollout().q[:], atol=1e-9)

@@ -388,3 +388,14 @@ def test_batch_learners_hand_out_one_generation_at_a_time():
     assert learner.generation == 1
     with pytest.raises(LearningError, match="generation"):
         learner.tell(a, np.array([1.0]))
+
+
+def test_power_goal_parameters_use_the_return_weighted_form():
+    # 1 dimension, 2 basis weights + 1 goal (no features): the goal follows ⟨R θ_goal⟩/⟨R⟩
+    structure = PolicyStructure(n_params=3, n_dims=1, features=PHI_2, n_extra=1)
+    learner = make_learner("power", np.zeros(3), structure, sigma=1.0)
+    params = [np.array([1.0, 0.0, 0.3]), np.array([0.0, 2.0, -0.6])]
+    for p, r in zip(params, TINY_REWARDS):
+        learner.tell(Sample(p), r)
+    R = [r.mean() for r in TINY_REWARDS[:2]]
+    np.testing.assert_allclose(learner.mean[2], (R[0] * 0.3 - R[1] * 0.6) / (R[0] + R[1]), rtol=1e-9)

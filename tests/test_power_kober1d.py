@@ -68,3 +68,27 @@ def test_power_learns_kober_demo_like_the_matlab_samples(hyper):
 def test_power_variants_learn_kober_demo(hyper):
     finals = np.array([learn(seed, **hyper)[1] for seed in (0, 1)])
     assert np.all(finals > 0.9), finals
+
+
+def explored_rewards(sample) -> np.ndarray:
+    """As :func:`kober_rewards`, for samples that explore on the acceleration (``noise``)."""
+    noise = None if sample.noise is None else sample.noise[: DMP_1D.n_steps]
+    traj = DMP_1D.rollout(params=sample.params, noise=noise, eps_t=sample.eps_t)
+    y = np.append(traj.q[1:, 0], traj.q[-1, 0] + DMP_1D.dt * traj.dq[-1, 0])
+    return np.exp(-np.abs(1.0 - y))
+
+
+@pytest.mark.parametrize("name, hyper, budget, band", [
+    # Kober's FD sample: δ = 0.005, α = 1e5, 11 rollouts per gradient, 5000 rollouts → 0.933-0.937
+    ("fdg", dict(perturbation=0.005, step_size=1e5), 5000, (0.92, 0.95)),
+    # Kober's eRWR sample: σ = 50 on the acceleration, 10 best, 1000 rollouts → ≈0.872 (best 0.883);
+    # the global weighted least squares here (not per-basis LWR) lands a little higher
+    ("rwr", dict(sigma=50.0), 1000, (0.85, 0.93)),
+])
+def test_baselines_on_kober_demo(name, hyper, budget, band):
+    learner = make_learner(name, np.zeros(10), STRUCTURE, seed=0, **hyper)
+    for _ in range(budget):
+        sample = learner.ask()
+        learner.tell(sample, explored_rewards(sample))
+    final = kober_rewards(learner.mean).mean()
+    assert band[0] < final < band[1], final
