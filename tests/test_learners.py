@@ -8,7 +8,6 @@ import pytest
 
 from wamctl.errors import LearningError
 from wamctl.learners import LEARNERS, PolicyStructure, Sample, hyper_parameters, make_learner
-from wamctl.learners.power import DENOMINATOR_EPS
 
 # ----------------------------------------------------------------------------- a task
 # A linear policy over local basis functions, as a DMP's forcing term: the action of

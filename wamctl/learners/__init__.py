@@ -22,12 +22,11 @@ from typing import Any
 import numpy as np
 
 from .base import Learner, PolicyStructure, Sample
-from .power import PoWER
-
 from .cmaes import CMAES
 from .enac import ENAC
 from .fdg import FDG
 from .pibb import PIBB
+from .power import PoWER
 from .rwr import RWR
 from .vpg import VPG
 

@@ -15,7 +15,6 @@ guards the solve. The ascent step is :math:`\theta \leftarrow \theta + \alpha\,g
 """
 from __future__ import annotations
 
-from typing import Any
 
 import numpy as np
 
