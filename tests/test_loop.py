@@ -1,0 +1,196 @@
+"""The control loop: tick order, same-tick fault handling, stop-then-idle, accounting."""
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from loop_fakes import FakeArm
+from wamctl import robot
+from wamctl.clock import FakeTime, LockstepClock
+from wamctl.controllers import DampingStop, GravityCompensation
+from wamctl.dynamics import ArmDynamics
+from wamctl.errors import SafetyFault
+from wamctl.loop import STOP_DURATION, STOP_VELOCITY, ControlLoop, EpisodeLog
+from wamctl.rt import LoopJob, run_in_process
+from wamctl.safety import SafetyLimits
+
+DYN = ArmDynamics()
+LIMITS = SafetyLimits()
+
+
+class Scripted:
+    """Gravity compensation plus a scripted extra torque per tick."""
+
+    def __init__(self, extra: np.ndarray, dynamics=DYN) -> None:
+        self.extra = extra
+        self.dynamics = dynamics
+        self.calls = []
+
+    def reset(self, state):
+        self.calls.clear()
+
+    def update(self, tick, state, tau_out):
+        self.calls.append(tick)
+        np.copyto(tau_out, self.dynamics.gravity(state.q))
+        if tick < len(self.extra):
+            tau_out += self.extra[tick]
+
+
+def _arm(**kw):
+    arm = FakeArm(dynamics=DYN, **kw)
+    arm.open()
+    return arm
+
+
+def test_gravity_compensation_holds_the_arm_and_fills_log_and_hook():
+    arm = _arm()
+    log = EpisodeLog.allocate(200)
+    seen = []
+    result = ControlLoop(arm, DYN).run(GravityCompensation(DYN), 200, log=log,
+                                      on_tick=lambda k, s: seen.append((k, s.t)))
+    assert result.ok and result.ticks_run == 200 and result.stats.ticks == 200
+    assert np.abs(log.q - robot.START).max() < 1e-9  # the model is the plant
+    assert log.n == 200 and [k for k, _ in seen] == list(range(200))
+    np.testing.assert_allclose(log.t, np.arange(200) * arm.period)
+    np.testing.assert_allclose(log.tau, np.array(arm.sent))  # the log holds what was sent
+    assert result.stats.clock == "lockstep" and result.stats.overruns == 0
+    assert arm.is_active  # a run that ends normally leaves the backend active
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 100), st.integers(0, 6), st.floats(1.001, 50.0), st.sampled_from([-1, 1]),
+       st.integers(0, 2**31))
+def test_a_torque_spike_trips_in_its_own_tick_and_is_never_sent(k, j, factor, side, seed):
+    rng = np.random.default_rng(seed)
+    n = 120
+    extra = rng.normal(0.0, 0.002, (n, 7)) * robot.TORQUE_LIMIT  # tiny, smooth enough
+    extra[k, j] = side * factor * robot.TORQUE_LIMIT[j] * 2  # far beyond any gravity load
+    arm = _arm()
+    result = ControlLoop(arm, DYN).run(Scripted(extra), n)
+    assert result.fault is not None and result.fault.tick == k
+    assert result.fault.quantity == "torque" and result.fault.joint == j
+    sent = np.array(arm.sent)
+    assert (np.abs(sent) <= robot.TORQUE_LIMIT + 1e-12).all()
+    # the faulty tick sent the damping stop g(q) - K dq instead of the command
+    last = result.record.to_dict()
+    assert last["tick"][-1] == k  # the record ends at the fault
+    q, dq = np.array(last["q"][-1]), np.array(last["dq"][-1])
+    expected = DYN.gravity(q) - robot.KD_STOP * dq
+    np.testing.assert_allclose(sent[k], np.clip(expected, -robot.TORQUE_LIMIT, robot.TORQUE_LIMIT))
+    np.testing.assert_allclose(last["tau_sent"][-1], sent[k])
+    assert abs(last["tau_cmd"][-1][j]) > robot.TORQUE_LIMIT[j]  # the command is on record
+    assert arm.idled == 1 and not arm.is_active
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2**31), st.floats(1e-3, 1e4),
+       st.none() | st.tuples(st.integers(0, 59), st.integers(0, 6),
+                             st.sampled_from([np.nan, np.inf, -np.inf])))
+def test_commands_sent_never_exceed_the_torque_limit(seed, scale, poison):
+    extra = np.random.default_rng(seed).normal(0.0, scale, (60, 7))
+    if poison is not None:
+        extra[poison[0], poison[1]] = poison[2]
+    arm = _arm()
+    result = ControlLoop(arm, DYN).run(Scripted(extra), 60)
+    sent = np.array(arm.sent)
+    assert np.isfinite(sent).all() and (np.abs(sent) <= robot.TORQUE_LIMIT).all()
+    if result.fault is None:
+        assert result.ticks_run == 60
+
+
+def test_velocity_fault_trips_on_the_first_tick_over_the_limit_then_stops_and_idles():
+    arm = FakeArm()  # unit double integrator: a constant push accelerates J1
+    arm.open()
+    push = np.zeros((2000, 7))
+    push[:, 0] = 100.0  # 100 rad/s^2: the 4 rad/s limit is reached after ~0.04 s
+    log = EpisodeLog.allocate(2000)
+
+    class Push:
+        def reset(self, state): pass
+        def update(self, tick, state, tau_out): np.copyto(tau_out, push[tick])
+
+    result = ControlLoop(arm, DYN).run(Push(), 2000, log=log)
+    fault = result.fault
+    first_over = int(np.flatnonzero(np.abs(log.dq[:log.n, 0]) > robot.VELOCITY_LIMIT[0])[0])
+    assert fault.quantity == "velocity" and fault.joint == 0 and fault.tick == first_over
+    assert log.n == first_over + 1
+    # the damping stop ran after the fault tick, then the backend was idled
+    assert result.stats.ticks > result.ticks_run
+    assert result.stats.ticks - result.ticks_run <= round(STOP_DURATION / arm.period)
+    assert arm.idled == 1 and not arm.is_active
+    with pytest.raises(SafetyFault) as info:
+        result.raise_for_fault()
+    assert info.value.fault is fault and len(info.value.record) == min(fault.tick + 1, 50)
+    assert "J1 velocity" in str(info.value)
+
+
+def test_damping_stop_brings_a_moving_arm_to_rest_before_idling():
+    arm = _arm(dq0=np.r_[0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 13.0])  # J7 over its limit at once
+    result = ControlLoop(arm, DYN).run(GravityCompensation(DYN), 100)
+    assert result.fault.quantity == "velocity" and result.fault.tick == 0
+    assert np.abs(result.final_state.dq).max() < STOP_VELOCITY
+    assert arm.idled == 1
+
+
+@pytest.mark.parametrize("where", ["read", "write"])
+def test_backend_errors_become_faults_and_idle_at_once(where):
+    arm = _arm(fail_at=(30, where, "unstable"))
+    result = ControlLoop(arm, DYN).run(GravityCompensation(DYN), 100)
+    assert result.fault.quantity == "unstable" and result.fault.tick == 30
+    assert "unstable" in str(result.fault)
+    assert result.stats.ticks == result.ticks_run  # no damping stop through a broken backend
+    assert arm.idled == 1 and not arm.is_active
+
+
+def test_wall_clock_accounting_with_fake_time():
+    """Compute time and overruns come from the clock's time base: a scripted
+    compute of 0.5 ms per tick, with three ticks that take 5 ms."""
+    fake = FakeTime(read_cost_ns=100)
+    clock = fake.clock(0.002)
+    slow = {10, 11, 40}
+
+    class Work(GravityCompensation):
+        def update(self, tick, state, tau_out):
+            super().update(tick, state, tau_out)
+            fake.advance(5_000_000 if tick in slow else 500_000)
+
+    arm = _arm()
+    result = ControlLoop(arm, DYN, clock=clock).run(Work(DYN), 100)
+    s = result.stats
+    assert result.ok and s.ticks == 100 and s.clock == "wall"
+    assert s.compute_us["p50"] == pytest.approx(500, abs=2)
+    assert s.compute_us["max"] == pytest.approx(5000, abs=2)
+    # d_k = 2k ms from tick 10 on. Tick 10 ends at 5 ms: tick 11 (due 2) is 3 ms
+    # late, skips 1 period (4), next due 6. Tick 11 ends at 10: tick 12 is 4 ms
+    # late, skips 2 (8, 10), next due 12; tick 12 ends at 10.5: tick 13 on time.
+    # Tick 40 like tick 10: tick 41 is 3 ms late, 1 skip. Total: 3 overruns, 4 skips.
+    assert s.overruns == 3 and s.skipped_periods == 4
+    assert s.lateness_us["p50"] < 5 and s.lateness_us["max"] == pytest.approx(4000, abs=10)
+
+
+def test_clock_and_backend_period_must_agree():
+    with pytest.raises(ValueError, match="period"):
+        ControlLoop(_arm(), DYN, clock=LockstepClock(0.001))
+
+
+def test_lockstep_per_tick_compute_fits_the_period():
+    """Not a timing target (that is `wamctl bench loop`), a sanity bound."""
+    result = ControlLoop(_arm(), DYN).run(GravityCompensation(DYN), 300)
+    assert result.stats.compute_us["p50"] < 2000
+
+
+def test_run_in_process_returns_stats_fault_and_log():
+    job = LoopJob("fake", {}, functools.partial(_damping), n_ticks=100, log=True,
+                  backend_factory=functools.partial(FakeArm, dynamics=None))
+    result, grant = run_in_process(job, context="fork")
+    assert result.ok and result.stats.ticks == 100 and result.stats.clock == "wall"
+    assert result.log.n == 100 and result.stats.gc_frozen == grant.gc_frozen
+    assert result.stats.sched_fifo == grant.sched_fifo
+
+
+def _damping(dynamics, state):
+    return DampingStop(dynamics)
