@@ -54,7 +54,8 @@ def _vector(name: str, value: Any, source: str = "move") -> np.ndarray:
                           source=source, field=name, value=np.asarray(value).tolist())
     for j, v in enumerate(arr):
         if not math.isfinite(v):
-            raise ConfigError(f"J{j + 1} is not finite", source=source, field=name, value=float(v))
+            raise ConfigError(f"{name}: J{j + 1} is not finite", source=source, field=f"J{j + 1}",
+                              value=float(v))
     return arr
 
 
