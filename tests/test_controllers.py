@@ -118,3 +118,56 @@ def test_negative_gains_are_rejected():
         JointTracking(DYN, ref, kp=-robot.KP_SL)
     with pytest.raises(ValueError, match="kd"):
         DampingStop(DYN, kd=np.r_[1.0, 1, 1, 1, 1, 1, np.nan])
+
+
+# -- against the MuJoCo backend -------------------------------------------------------------
+@pytest.fixture
+def sim(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo may write MUJOCO_LOG.TXT into the cwd
+    from wamctl.backend import create_backend
+    with create_backend("sim") as backend:
+        yield backend
+
+
+def test_tracking_follows_a_reference_in_sim(sim):
+    from wamctl.bench.loop import SwingTracking, swing_reference
+
+    n = 1500
+    loop = ControlLoop(sim)
+    log = EpisodeLog.allocate(n)
+    assert loop.run(SwingTracking(loop.dynamics, n, sim.period), n, log=log).ok
+    ref = swing_reference(log.q[0], n, sim.period)
+    assert np.abs(ref.q - log.q).max() < 2e-3
+    assert np.abs(log.q[:, 0] - log.q[0, 0]).max() > 0.4  # it really swung (2 A = 0.5 rad)
+
+
+def test_gravity_compensation_holds_the_sim_arm(sim):
+    sim.open()
+    loop = ControlLoop(sim)
+    assert move_to_start(loop)
+    q0 = sim.read().q.copy()
+    result = loop.run(GravityCompensation(loop.dynamics), 1000)
+    assert result.ok and np.abs(result.final_state.q - q0).max() < 1e-3
+
+
+def move_to_start(loop):
+    from wamctl.moves import move_to
+    return move_to(loop.backend, robot.START, loop=loop).loop.ok
+
+
+def test_a_runaway_wrist_trips_the_velocity_limit_then_stops_and_idles_in_sim(sim):
+    loop = ControlLoop(sim)
+    assert move_to_start(loop)
+
+    class Runaway(GravityCompensation):
+        def update(self, tick, state, tau_out):
+            super().update(tick, state, tau_out)
+            # ramp J7 (the lightest joint) to nearly full torque within the rate limit
+            step = 0.9 * robot.TORQUE_RATE_LIMIT[6] * sim.period
+            tau_out[6] = min(0.95 * robot.TORQUE_LIMIT[6], tau_out[6] + step * (tick + 1))
+
+    result = loop.run(Runaway(loop.dynamics), 500)
+    assert result.fault is not None and result.fault.quantity == "velocity"
+    assert result.fault.joint == 6 and result.fault.tick < 100
+    assert not sim.is_active  # idled after the damping stop
+    assert abs(result.final_state.dq[6]) < robot.VELOCITY_LIMIT[6]

@@ -172,6 +172,19 @@ def test_wall_clock_accounting_with_fake_time():
     assert s.lateness_us["p50"] < 5 and s.lateness_us["max"] == pytest.approx(4000, abs=10)
 
 
+def test_the_torque_rate_limit_holds_across_consecutive_runs():
+    arm = _arm()
+    loop = ControlLoop(arm, DYN)
+    assert loop.run(GravityCompensation(DYN), 10).ok
+    jump = np.zeros((10, 7))
+    jump[:, 1] = 0.3 * robot.TORQUE_LIMIT[1]  # within the torque limit, far beyond 10 N m/tick
+    result = loop.run(Scripted(jump), 10)
+    assert result.fault.quantity == "torque_rate" and result.fault.tick == 0
+    assert result.fault.joint == 1
+    # after the fault the backend was idled: a new activation starts without history
+    assert loop.run(Scripted(jump), 10).ok
+
+
 def test_clock_and_backend_period_must_agree():
     with pytest.raises(ValueError, match="period"):
         ControlLoop(_arm(), DYN, clock=LockstepClock(0.001))

@@ -95,3 +95,30 @@ def test_move_to_reaches_the_goal_within_limits_on_a_model_arm():
     assert (np.abs(sent) <= robot.TORQUE_LIMIT).all()
     summary = result.move.summary()
     assert (np.array(summary["peak_velocity_rad_s"]) <= LIM.velocity * (1 + 1e-6)).all()
+
+
+# -- against the MuJoCo backend -------------------------------------------------------------
+@pytest.fixture
+def sim(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo may write MUJOCO_LOG.TXT into the cwd
+    from wamctl.backend import create_backend
+    with create_backend("sim") as backend:
+        yield backend
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_move_reaches_its_target_within_limits_in_sim(sim, seed):
+    from wamctl.loop import EpisodeLog
+
+    loop = ControlLoop(sim)
+    assert move_to(sim, robot.START, loop=loop).loop.ok  # from the stand's zero pose
+    goal = robot.START + np.random.default_rng(seed).uniform(-0.3, 0.3, 7)
+    log = EpisodeLog.allocate(4000)
+    from wamctl.moves import prepare_move
+    prepared = prepare_move(loop, goal)
+    result = loop.run(prepared.controller, prepared.n_ticks, log=log)
+    assert result.ok, result.fault
+    assert np.abs(goal - result.final_state.q).max() < 1e-3
+    # the arm itself stayed within the move's velocity limits (tracking adds little)
+    assert (np.abs(log.dq[:log.n]).max(axis=0) <= LIM.velocity * 1.05).all()
+    assert (np.abs(log.tau[:log.n]) <= robot.TORQUE_LIMIT).all()

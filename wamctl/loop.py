@@ -22,7 +22,10 @@ beyond the small wrappers numpy and Pinocchio return)::
 On a safety fault the damping stop's torque replaces the command *in the same
 tick*; the loop keeps running the damping stop until every joint is slower
 than ``STOP_VELOCITY`` or ``STOP_DURATION`` has passed, then calls
-``backend.idle()``. A backend fault (read or write returned ERROR) means the
+``backend.idle()``. The torque-rate limit also holds across runs: a run that
+follows a clean run on the same, still active backend starts from the last
+command sent (a first run after activation has no previous command, so only
+its magnitude is bounded). A backend fault (read or write returned ERROR) means the
 backend cannot be trusted to execute commands: it is idled at once. Either way
 :meth:`ControlLoop.run` *returns* (errors are status values inside the loop)
 and :meth:`LoopResult.raise_for_fault` turns the fault into
@@ -232,6 +235,7 @@ class ControlLoop:
         self.record_ticks = int(record_ticks)
         self._tau_cmd = np.zeros(robot.N_JOINTS)
         self._tau_sent = np.zeros(robot.N_JOINTS)
+        self._continues = False  # the backend still holds our last command
 
     def run(self, controller: Controller, n_ticks: int, *,
             on_tick: Callable[[int, JointState], None] | None = None,
@@ -278,7 +282,10 @@ class ControlLoop:
         else:
             controller.reset(state)
             self.stop.reset(state)
-            safety.reset(state)
+            # a backend still active after a clean run keeps our last command:
+            # the first new command must not jump away from it either
+            safety.reset(state, tau_sent if self._continues and backend.is_active else None)
+        self._continues = False
 
         gc_was_enabled = gc.isenabled()
         gc.disable()  # a gen-1 collection is ~1 ms: never inside a tick
@@ -327,6 +334,7 @@ class ControlLoop:
                     executed = self._damping_stop(k, stop_ticks, lateness, compute, whole)
                 backend.idle()
             final = backend.read().copy()
+            self._continues = fault is None and backend.is_active
         finally:
             if gc_was_enabled:
                 gc.enable()

@@ -281,6 +281,51 @@ class MoveResult:
         return float(np.abs(self.final_error).max())
 
 
+@dataclass
+class PreparedMove:
+    """A move planned from the measured state, ready to run: ``loop.run(controller, n_ticks)``.
+
+    Attributes
+    ----------
+    move : JointMove
+    controller : JointTracking
+        Tracks :attr:`move` (as a :class:`MoveReference`), then holds the goal.
+    n_ticks : int
+        The move plus the settling time, in ticks.
+    """
+
+    move: JointMove
+    controller: JointTracking
+    n_ticks: int
+
+
+def prepare_move(loop: Any, q_goal: np.ndarray, *, limits: MoveLimits | None = None,
+                 settle: float = SETTLE_TIME, kp: np.ndarray | None = None,
+                 kd: np.ndarray | None = None) -> PreparedMove:
+    """Validate ``q_goal``, read the state through ``loop.backend`` and plan from it.
+
+    Nothing moves yet (the backend is only opened and read), so a caller can
+    show the plan and ask for confirmation first. Parameters as :func:`move_to`.
+    """
+    if not settle >= 0:
+        raise ConfigError("must be >= 0 s", field="settle", value=settle)
+    goal = check_target(q_goal, loop.limits)
+    backend = loop.backend
+    backend.open()
+    state = backend.read()
+    move = plan_move(state.q, goal, limits, dq_start=state.dq, safety=loop.limits)
+    reference = move.as_reference(loop.period)
+    gains = {k: v for k, v in (("kp", kp), ("kd", kd)) if v is not None}
+    controller = JointTracking(loop.dynamics, reference, **gains)
+    return PreparedMove(move, controller, len(reference) + int(math.ceil(settle / loop.period)))
+
+
+def run_move(loop: Any, prepared: PreparedMove) -> MoveResult:
+    """Run a :class:`PreparedMove` on ``loop``; see :func:`move_to`."""
+    result = loop.run(prepared.controller, prepared.n_ticks)
+    return MoveResult(prepared.move, result, prepared.move.q_goal - result.final_state.q)
+
+
 def move_to(backend: Backend, q_goal: np.ndarray, *, limits: MoveLimits | None = None,
             loop: Any = None, settle: float = SETTLE_TIME, kp: np.ndarray | None = None,
             kd: np.ndarray | None = None) -> MoveResult:
@@ -289,7 +334,7 @@ def move_to(backend: Backend, q_goal: np.ndarray, *, limits: MoveLimits | None =
     Parameters
     ----------
     backend : Backend
-        Opened; activated if needed.
+        Opened if needed, then activated by the loop.
     q_goal : array_like, shape (7,)
         [rad], validated against the loop's safety limits before moving.
     limits : MoveLimits, optional
@@ -309,14 +354,7 @@ def move_to(backend: Backend, q_goal: np.ndarray, *, limits: MoveLimits | None =
 
     if loop is None:
         loop = ControlLoop(backend)
-    goal = check_target(q_goal, loop.limits)
-    backend.open()
-    backend.activate()
-    state = backend.read()
-    move = plan_move(state.q, goal, limits, dq_start=state.dq, safety=loop.limits)
-    reference = move.as_reference(loop.period)
-    gains = {k: v for k, v in (("kp", kp), ("kd", kd)) if v is not None}
-    controller = JointTracking(loop.dynamics, reference, **gains)
-    n_ticks = len(reference) + int(math.ceil(settle / loop.period))
-    result = loop.run(controller, n_ticks)
-    return MoveResult(move, result, goal - result.final_state.q)
+    elif loop.backend is not backend:
+        raise ValueError("move_to: the loop drives a different backend")
+    prepared = prepare_move(loop, q_goal, limits=limits, settle=settle, kp=kp, kd=kd)
+    return run_move(loop, prepared)

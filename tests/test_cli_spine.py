@@ -1,0 +1,104 @@
+"""The CLI spine: `wamctl move`, `wamctl status`, `wamctl bench loop`, in-process and via -m."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from wamctl import robot
+from wamctl.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo may write MUJOCO_LOG.TXT into the cwd
+
+
+def test_python_m_wamctl_help_lists_the_commands():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-m", "wamctl", "--help"], capture_output=True,
+                         text=True, env=env, timeout=120, check=True).stdout
+    for command in ("move", "status", "bench"):
+        assert command in out
+
+
+@pytest.mark.parametrize("argv", [["move", "--help"], ["status", "--help"],
+                                  ["bench", "loop", "--help"]])
+def test_help_explains(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert "--backend" in out and "--period" in out
+
+
+def test_move_start_plans_moves_and_reports_the_final_error(capsys):
+    assert main(["move", "start"]) == 0
+    out = capsys.readouterr().out
+    assert "move plan" in out and "final error" in out
+    assert out.count("J7") == 2  # one row in the plan, one in the result
+
+
+def test_move_to_explicit_joint_angles(capsys):
+    goal = robot.START + 0.1
+    assert main(["move", "--to", *map(str, goal), "--speed", "0.5", "--settle", "0.2"]) == 0
+    assert "max |error|" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["move", "--to", "0", "0", "0", "3.2", "0", "0", "0"], "J4"),
+    (["move"], "exactly one"),
+    (["move", "home", "--to", "0", "0", "0", "1", "0", "0", "0"], "exactly one"),
+])
+def test_move_rejects_bad_targets_before_moving(argv, needle, capsys):
+    assert main(argv) == 2
+    assert needle in capsys.readouterr().err
+
+
+def test_status_json_reports_backend_state_and_limits(capsys):
+    assert main(["status", "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["backend"]["backend"] == "sim" and report["status"] == "OK"
+    joints = report["joints"]
+    assert [j["joint"] for j in joints] == [f"J{i}" for i in range(1, 8)]
+    np.testing.assert_allclose([j["torque_limit_nm"] for j in joints], robot.TORQUE_LIMIT)
+    np.testing.assert_allclose([j["soft_upper_rad"] for j in joints],
+                               robot.JOINT_UPPER - robot.POSITION_MARGIN)
+
+
+def test_status_table(capsys):
+    assert main(["status"]) == 0
+    out = capsys.readouterr().out
+    assert "joint state" in out and "J7" in out
+
+
+def _check_bench(report, clock):
+    assert report["clock"] == clock
+    for key in ("ticks", "overruns", "skipped_periods", "sched_fifo", "mlockall", "gc_frozen"):
+        assert key in report
+    assert set(report["lateness_us"]) >= {"p50", "p99", "max"}
+    assert set(report["compute_us"]) >= {"p50", "p99"}
+    assert report["fault"] is None and report["tracking_error_rad"] < 0.05
+
+
+def test_bench_loop_wall_clock_prints_one_json_object(capsys):
+    assert main(["bench", "loop", "--seconds", "0.6"]) == 0
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)  # stdout is exactly one JSON object
+    _check_bench(report, "wall")
+    assert report["ticks"] == 300 and report["lockstep"]["ticks"] == 300
+    assert "bench loop" in captured.err  # the table goes to stderr
+
+
+def test_bench_loop_lockstep(capsys):
+    assert main(["bench", "loop", "--seconds", "0.6", "--lockstep", "--period", "0.001"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    _check_bench(report, "lockstep")
+    assert report["ticks"] == 600 and report["period_s"] == 0.001
