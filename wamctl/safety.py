@@ -258,8 +258,8 @@ class SafetyMonitor:
 
     Notes
     -----
-    The fast path (no violation) is a handful of numpy reductions into
-    preallocated buffers; the violating joint is located only on a fault.
+    The fast path (no violation) is eight numpy calls on preallocated buffers
+    (one packed comparison); the violating joint is located only on a fault.
     """
 
     def __init__(self, limits: SafetyLimits | None = None, period: float = 0.002) -> None:
@@ -267,14 +267,37 @@ class SafetyMonitor:
             raise ValueError(f"period must be > 0 s, got {period!r}")
         self.limits = limits if limits is not None else SafetyLimits()
         self.period = float(period)
+        n = robot.N_JOINTS
         self._soft_lower = self.limits.soft_lower
         self._soft_upper = self.limits.soft_upper
         self._max_step = self.limits.torque_rate * self.period  # [N m per tick]
         self._lower = self._soft_lower.copy()  # effective (ratcheted) limits
         self._upper = self._soft_upper.copy()
-        self._prev = np.zeros(robot.N_JOINTS)
+        self._ratcheting = False
+        self._prev = np.zeros(n)
         self._has_prev = False
-        self._buf = np.zeros(robot.N_JOINTS)
+        self._buf = np.zeros(n)
+        # Fast path: one packed vector x = |(q - c, dq, tau, tau - tau_prev)| checked
+        # against one bound vector (h, v_max, tau_max, max step) in a single compare;
+        # c, h are the centre and half-width of the position range. NaN fails every
+        # comparison, so non-finite values also leave the fast path.
+        self._x = np.zeros(4 * n)
+        self._bound = np.zeros(4 * n)
+        self._ok = np.zeros(4 * n, dtype=bool)
+        self._xq, self._xdq, self._xtau, self._xstep = (self._x[i * n:(i + 1) * n] for i in range(4))
+        self._center = np.zeros(n)
+        self._half = self._bound[:n]
+        self._bound[n:2 * n] = self.limits.velocity
+        self._bound[2 * n:3 * n] = self.limits.torque
+        self._bound_step = self._bound[3 * n:]
+        self._bound_step[:] = self._max_step
+        self._update_range()
+
+    def _update_range(self) -> None:
+        np.add(self._lower, self._upper, out=self._center)
+        self._center *= 0.5
+        np.subtract(self._upper, self._lower, out=self._half)
+        self._half *= 0.5
 
     def reset(self, state: JointState, tau_prev: np.ndarray | None = None) -> None:
         """Start a run from ``state``.
@@ -289,11 +312,30 @@ class SafetyMonitor:
         # a non-finite start leaves the soft limits (and is caught by check)
         np.copyto(self._lower, self._soft_lower, where=~np.isfinite(self._lower))
         np.copyto(self._upper, self._soft_upper, where=~np.isfinite(self._upper))
+        self._ratcheting = bool((self._lower != self._soft_lower).any()
+                                or (self._upper != self._soft_upper).any())
+        self._update_range()
         if tau_prev is None:
             self._has_prev = False
+            self._prev.fill(0.0)
+            self._bound_step.fill(np.inf)
         else:
             np.copyto(self._prev, tau_prev)
             self._has_prev = True
+            np.copyto(self._bound_step, self._max_step)
+
+    def _ratchet(self, q: np.ndarray) -> None:
+        """Tighten the limits of joints that started outside towards the soft limits."""
+        buf = self._buf
+        np.add(q, POSITION_RATCHET_TOLERANCE, out=buf)
+        np.maximum(buf, self._soft_upper, out=buf)
+        np.fmin(self._upper, buf, out=self._upper)  # fmin: a NaN q leaves the limit alone
+        np.subtract(q, POSITION_RATCHET_TOLERANCE, out=buf)
+        np.minimum(buf, self._soft_lower, out=buf)
+        np.fmax(self._lower, buf, out=self._lower)
+        self._update_range()
+        if (self._upper == self._soft_upper).all() and (self._lower == self._soft_lower).all():
+            self._ratcheting = False
 
     def check(self, tick: int, state: JointState, tau: np.ndarray) -> Fault | None:
         """Check one tick. Returns the first violation or ``None``.
@@ -307,37 +349,40 @@ class SafetyMonitor:
         tau : ndarray, shape (7,)
             The controller's command [N m].
         """
+        q = state.q
+        if self._ratcheting:
+            self._ratchet(q)
+        x = self._x
+        np.subtract(q, self._center, out=self._xq)
+        np.copyto(self._xdq, state.dq)
+        np.copyto(self._xtau, tau)
+        np.subtract(tau, self._prev, out=self._xstep)
+        np.abs(x, out=x)
+        np.less_equal(x, self._bound, out=self._ok)
+        if self._ok.all():
+            return None
+        return self._classify(tick, state, tau)
+
+    def _classify(self, tick: int, state: JointState, tau: np.ndarray) -> Fault:
+        """Slow path: which limit was violated, in the documented order."""
         q, dq = state.q, state.dq
-        buf = self._buf
         if not (np.isfinite(q).all() and np.isfinite(dq).all() and np.isfinite(tau).all()):
             return self._non_finite(tick, state, tau)
-        # ratchet the effective limits of joints that started outside
-        np.add(q, POSITION_RATCHET_TOLERANCE, out=buf)
-        np.maximum(buf, self._soft_upper, out=buf)
-        np.minimum(self._upper, buf, out=self._upper)
-        np.subtract(q, POSITION_RATCHET_TOLERANCE, out=buf)
-        np.minimum(buf, self._soft_lower, out=buf)
-        np.maximum(self._lower, buf, out=self._lower)
-        if (q > self._upper).any() or (q < self._lower).any():
+        if (np.abs(q - self._center) > self._half).any():
             return self._position(tick, state)
-        np.abs(dq, out=buf)
-        if (buf > self.limits.velocity).any():
+        if (np.abs(dq) > self.limits.velocity).any():
             return self._worst(tick, state, VELOCITY, dq, self.limits.velocity)
-        np.abs(tau, out=buf)
-        if (buf > self.limits.torque).any():
+        if (np.abs(tau) > self.limits.torque).any():
             return self._worst(tick, state, TORQUE, tau, self.limits.torque)
-        if self._has_prev:
-            np.subtract(tau, self._prev, out=buf)
-            np.abs(buf, out=buf)
-            if (buf > self._max_step).any():
-                rate = (tau - self._prev) / self.period
-                return self._worst(tick, state, TORQUE_RATE, rate, self.limits.torque_rate)
-        return None
+        rate = (tau - self._prev) / self.period
+        return self._worst(tick, state, TORQUE_RATE, rate, self.limits.torque_rate)
 
     def sent(self, tau_sent: np.ndarray) -> None:
         """Tell the monitor which command actually went out (for the rate check)."""
         np.copyto(self._prev, tau_sent)
-        self._has_prev = True
+        if not self._has_prev:
+            np.copyto(self._bound_step, self._max_step)
+            self._has_prev = True
 
     def clip(self, tau: np.ndarray) -> np.ndarray:
         """Clip ``tau`` in place into ``±TORQUE_LIMIT`` (NaN/inf become 0) and return it."""
