@@ -52,6 +52,12 @@ def test_move_to_explicit_joint_angles(capsys):
     assert "max |error|" in capsys.readouterr().out
 
 
+def test_move_on_the_wall_clock(capsys):
+    assert main(["move", "home", "--realtime", "--settle", "0.1"]) == 0
+    out = capsys.readouterr().out
+    assert "wall clock" in out and "final error" in out
+
+
 @pytest.mark.parametrize("argv, needle", [
     (["move", "--to", "0", "0", "0", "3.2", "0", "0", "0"], "J4"),
     (["move"], "exactly one"),

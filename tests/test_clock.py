@@ -43,11 +43,10 @@ def _reference_schedule(work_ns, period, start):
     return expected
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=100, deadline=None)
 @given(st.lists(st.integers(min_value=0, max_value=5 * T), min_size=1, max_size=60))
 def test_skipped_periods_and_overruns_match_a_reference_model(work_ns):
-    read = 1  # 1 ns per clock reading keeps the fake close to the ideal model
-    fake = FakeTime(start_ns=0, read_cost_ns=read)
+    fake = FakeTime(start_ns=0, read_cost_ns=0)  # free clock readings: the model is exact
     clock = fake.clock(period=T / 1e9, spin=0.0)
     clock.start()
     start = clock.deadline_ns
@@ -56,18 +55,11 @@ def test_skipped_periods_and_overruns_match_a_reference_model(work_ns):
     for work in work_ns:
         lateness_seen.append(clock.wait())
         assert (clock.deadline_ns - start) % T == 0, "deadline left the grid"
-        assert clock.deadline_ns > fake.t_ns - read, "next deadline already passed"
+        assert clock.deadline_ns > fake.t_ns, "next deadline already passed"
         fake.advance(work)
-    tol = 4 * read * len(work_ns)  # reading costs accumulate along a chain of late ticks
-    for (exp_late, _), seen in zip(expected, lateness_seen):
-        assert abs(seen - exp_late) <= tol
-    exp_skipped = sum(s for _, s in expected)
-    # a lateness within `tol` of a period boundary may round either way
-    near = sum(1 for late, _ in expected if abs(late % T) <= tol or T - late % T <= tol)
-    assert abs(clock.skipped_periods - exp_skipped) <= near
-    exp_overruns = sum(1 for late, _ in expected if late > OVERRUN_FRACTION * T)
-    near_half = sum(1 for late, _ in expected if abs(late - OVERRUN_FRACTION * T) <= tol)
-    assert abs(clock.overruns - exp_overruns) <= near_half
+    assert lateness_seen == [late for late, _ in expected]
+    assert clock.skipped_periods == sum(skipped for _, skipped in expected)
+    assert clock.overruns == sum(1 for late, _ in expected if late > OVERRUN_FRACTION * T)
     assert clock.ticks == len(work_ns)
 
 

@@ -182,13 +182,14 @@ class FakeTime:
 
     ``sleep`` advances the time by exactly the requested duration plus a fixed
     ``oversleep`` [ns] (a model of wake-up latency); every reading of the time
-    advances it by ``read_cost`` [ns] so spin loops terminate. Simulate compute
-    with :meth:`advance`.
+    advances it by ``read_cost`` [ns] so spin loops terminate (0 makes reading
+    free, which is exact but only terminates with ``spin = 0``). Simulate
+    compute with :meth:`advance`.
     """
 
     def __init__(self, start_ns: int = 0, oversleep_ns: int = 0, read_cost_ns: int = 1000) -> None:
-        if read_cost_ns < 1:
-            raise ValueError("read_cost_ns must be >= 1 so spin loops advance")
+        if read_cost_ns < 0:
+            raise ValueError("read_cost_ns must be >= 0")
         self.t_ns = int(start_ns)
         self.oversleep_ns = int(oversleep_ns)
         self.read_cost_ns = int(read_cost_ns)

@@ -30,6 +30,10 @@ backend cannot be trusted to execute commands: it is idled at once. Either way
 :meth:`ControlLoop.run` *returns* (errors are status values inside the loop)
 and :meth:`LoopResult.raise_for_fault` turns the fault into
 :class:`wamctl.errors.SafetyFault` with the :class:`~wamctl.safety.FaultRecord`.
+
+Ticks are *executed* ticks: ``tick`` counts the controller calls, so a
+reference indexed by tick lags the wall clock by the periods skipped after an
+overrun (``stats.skipped_periods``; none in a lockstep run).
 """
 from __future__ import annotations
 
