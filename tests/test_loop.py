@@ -207,3 +207,30 @@ def test_run_in_process_returns_stats_fault_and_log():
 
 def _damping(dynamics, state):
     return DampingStop(dynamics)
+
+
+def test_ctrl_c_during_a_run_stops_the_arm_with_the_damping_stop_then_idles():
+    arm = _arm(dq0=np.full(7, 0.5))
+
+    def interrupt(tick, state):
+        if tick == 20:
+            raise KeyboardInterrupt
+
+    result = ControlLoop(arm, DYN).run(GravityCompensation(DYN), 100, on_tick=interrupt)
+    assert result.fault.quantity == "interrupted" and result.fault.tick == 20
+    assert result.stats.ticks > result.ticks_run  # the damping stop ran
+    assert arm.idled == 1 and not arm.is_active
+
+
+def test_a_controller_that_raises_idles_the_backend_and_propagates():
+    arm = _arm()
+
+    class Broken(GravityCompensation):
+        def update(self, tick, state, tau_out):
+            if tick == 5:
+                raise ZeroDivisionError("bug")
+            super().update(tick, state, tau_out)
+
+    with pytest.raises(ZeroDivisionError):
+        ControlLoop(arm, DYN).run(Broken(DYN), 100)
+    assert arm.idled == 1 and not arm.is_active

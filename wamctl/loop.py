@@ -22,7 +22,9 @@ beyond the small wrappers numpy and Pinocchio return)::
 On a safety fault the damping stop's torque replaces the command *in the same
 tick*; the loop keeps running the damping stop until every joint is slower
 than ``STOP_VELOCITY`` or ``STOP_DURATION`` has passed, then calls
-``backend.idle()``. The torque-rate limit also holds across runs: a run that
+``backend.idle()``; Ctrl-C (KeyboardInterrupt) during a run is treated the
+same way (fault ``"interrupted"``), and any other exception from a controller
+or hook idles the backend at once and propagates. The torque-rate limit also holds across runs: a run that
 follows a clean run on the same, still active backend starts from the last
 command sent (a first run after activation has no previous command, so only
 its magnitude is bounded). A backend fault (read or write returned ERROR) means the
@@ -275,9 +277,9 @@ class ControlLoop:
         compute = np.zeros(capacity, dtype=np.int64)
         whole = np.zeros(capacity, dtype=np.int64)
         tau_cmd, tau_sent = self._tau_cmd, self._tau_sent
-        log_rows = len(log) if log is not None else 0
-        if log is not None:
-            log.n = 0
+        rows = log if log is not None else EpisodeLog.allocate(0)
+        rows.n = 0
+        log_rows = len(rows)
 
         state = backend.read()
         fault: Fault | None = None
@@ -298,43 +300,49 @@ class ControlLoop:
         k = 0
         try:
             clock.start()
-            while fault is None and k < n_ticks:
-                lateness[k] = clock.wait()
-                t0 = now_ns()
-                state = backend.read()
-                if backend.read_status() is Status.ERROR:
-                    fault = self._backend_fault(k, state)
-                    break
-                t1 = now_ns()
-                controller.update(k, state, tau_cmd)
-                fault = safety.check(k, state, tau_cmd)
-                if fault is None:
-                    np.copyto(tau_sent, tau_cmd)
-                else:  # same tick: the damping stop goes out instead
-                    self.stop.update(k, state, tau_sent)
-                    safety.clip(tau_sent)
-                t2 = now_ns()
-                # record before writing: a lockstep write may advance the state
-                record.push(k, state, tau_cmd, tau_sent)
-                if k < log_rows:
-                    log.t[k] = state.t  # type: ignore[union-attr]
-                    log.q[k] = state.q  # type: ignore[union-attr]
-                    log.dq[k] = state.dq  # type: ignore[union-attr]
-                    log.tau[k] = tau_sent  # type: ignore[union-attr]
-                    log.n = k + 1  # type: ignore[union-attr]
-                status = backend.write(tau_sent)
-                safety.sent(tau_sent)
-                if on_tick is not None:
-                    on_tick(k, state)
-                compute[k] = t2 - t1
-                whole[k] = now_ns() - t0
-                k += 1
-                if fault is None and status is Status.ERROR:
-                    fault = self._backend_fault(k - 1, state)
+            try:
+                while fault is None and k < n_ticks:
+                    lateness[k] = clock.wait()
+                    t0 = now_ns()
+                    state = backend.read()
+                    if backend.read_status() is Status.ERROR:
+                        fault = self._backend_fault(k, state)
+                        break
+                    t1 = now_ns()
+                    controller.update(k, state, tau_cmd)
+                    fault = safety.check(k, state, tau_cmd)
+                    if fault is None:
+                        np.copyto(tau_sent, tau_cmd)
+                    else:  # same tick: the damping stop goes out instead
+                        self.stop.update(k, state, tau_sent)
+                        safety.clip(tau_sent)
+                    t2 = now_ns()
+                    # record before writing: a lockstep write may advance the state
+                    record.push(k, state, tau_cmd, tau_sent)
+                    if k < log_rows:
+                        rows.t[k] = state.t
+                        rows.q[k] = state.q
+                        rows.dq[k] = state.dq
+                        rows.tau[k] = tau_sent
+                        rows.n = k + 1
+                    status = backend.write(tau_sent)
+                    safety.sent(tau_sent)
+                    if on_tick is not None:
+                        on_tick(k, state)
+                    compute[k] = t2 - t1
+                    whole[k] = now_ns() - t0
+                    k += 1
+                    if fault is None and status is Status.ERROR:
+                        fault = self._backend_fault(k - 1, state)
+            except KeyboardInterrupt:  # the operator stops the arm: a fault, damped
+                fault = Fault.interrupted(k, state.t)
+            except BaseException:
+                backend.idle()  # a bug in a controller or hook: never leave torques on
+                raise
             ticks_run = k
             executed = k
             if fault is not None:
-                if fault.quantity in _MONITOR_QUANTITIES:
+                if fault.quantity in _DAMPED_FAULTS:
                     executed = self._damping_stop(k, stop_ticks, lateness, compute, whole)
                 backend.idle()
             final = backend.read().copy()
@@ -387,4 +395,6 @@ class ControlLoop:
         return Fault.from_backend(tick, state.t, bf.kind, bf.message, bf.joint)
 
 
-_MONITOR_QUANTITIES = frozenset({"position", "velocity", "torque", "torque_rate", "non_finite"})
+#: Faults after which the damping stop runs (the backend still works).
+_DAMPED_FAULTS = frozenset({"position", "velocity", "torque", "torque_rate", "non_finite",
+                            "interrupted"})

@@ -47,6 +47,8 @@ VELOCITY = "velocity"
 TORQUE = "torque"
 TORQUE_RATE = "torque_rate"
 NON_FINITE = "non_finite"
+#: The operator interrupted the run (Ctrl-C); handled like a limit violation.
+INTERRUPTED = "interrupted"
 
 UNITS = {POSITION: "rad", VELOCITY: "rad/s", TORQUE: "N m", TORQUE_RATE: "N m/s"}
 
@@ -144,7 +146,8 @@ class Fault:
         0-based joint index (shown as J1..J7), None if no single joint.
     quantity : str
         ``"position"``, ``"velocity"``, ``"torque"``, ``"torque_rate"``,
-        ``"non_finite"`` or a backend fault kind (``"unstable"``, ...).
+        ``"non_finite"``, ``"interrupted"`` (Ctrl-C) or a backend fault kind
+        (``"unstable"``, ...).
     value, limit : float
         The offending value and the bound it broke (NaN when not applicable).
     message : str
@@ -180,6 +183,11 @@ class Fault:
     def non_finite(cls, tick: int, t: float, joint: int, what: str, value: float) -> "Fault":
         message = f"J{joint + 1} {what} is {value} (not finite) at t={t:.3f} s (tick {tick})"
         return cls(tick, t, joint, NON_FINITE, float(value), math.nan, message)
+
+    @classmethod
+    def interrupted(cls, tick: int, t: float) -> "Fault":
+        message = f"interrupted by the operator at t={t:.3f} s (tick {tick}); the arm was stopped"
+        return cls(tick, t, None, INTERRUPTED, math.nan, math.nan, message)
 
     @classmethod
     def from_backend(cls, tick: int, t: float, kind: str, message: str,

@@ -16,9 +16,10 @@ Prints ONE JSON object on stdout (progress and a table on stderr):
 ``ticks``, ``overruns``, ``skipped_periods``, ``lateness_us {p50, p99, max}``,
 ``compute_us {p50, p99, max}`` (controller + safety), ``tick_us`` (whole tick
 including the simulation step), ``sched_fifo``, ``mlockall``, ``gc_frozen``,
-``tracking_error_rad`` (max |q_d - q| after the first 0.5 s), ``lockstep {...}`` and ``targets`` (compute p99 <= 100
-µs; lateness p99 <= 100 µs and overruns <= 0.1 % of ticks, where SCHED_FIFO was
-granted).
+``tracking_error_rad`` (max |q_d - q| after the first 0.5 s), ``lockstep {...}``
+(the same numbers on the lockstep clock) and ``targets``: compute p99 <= 100 µs;
+lateness p99 <= 100 µs and overruns <= 0.1 % of ticks (judged where SCHED_FIFO
+was granted).
 """
 from __future__ import annotations
 

@@ -95,6 +95,9 @@ def run(args: argparse.Namespace) -> int:
             err.print("[bold]The arm will move. Keep the E-stop at hand. Press Enter to start, "
                       "Ctrl-C to abort.[/bold]")
             input()
+            # the arm may have been moved while we waited: plan again from where it is now
+            prepared = prepare_move(loop, goal, limits=limits, settle=args.settle)
+            out.print(f"re-planned from the current state: {prepared.move.duration:.3f} s")
         # the CLI process has no other threads, so the loop runs alone in it
         grant = request_realtime() if loop.clock.realtime else None
         try:
