@@ -234,3 +234,63 @@ def test_a_controller_that_raises_idles_the_backend_and_propagates():
     with pytest.raises(ZeroDivisionError):
         ControlLoop(arm, DYN).run(Broken(DYN), 100)
     assert arm.idled == 1 and not arm.is_active
+
+
+def test_position_fault_trips_on_the_first_tick_beyond_the_soft_limit():
+    arm = FakeArm(q0=np.zeros(7), dq0=np.r_[0, 0, 0, 1.0, 0, 0, 0])  # J4 drifts at 1 rad/s
+    arm.open()
+
+    class Coast:
+        def reset(self, state): pass
+        def update(self, tick, state, tau_out): tau_out.fill(0.0)
+
+    log = EpisodeLog.allocate(5000)
+    result = ControlLoop(arm, DYN).run(Coast(), 5000, log=log)
+    soft_upper = robot.JOINT_UPPER[3] - robot.POSITION_MARGIN
+    first = int(np.flatnonzero(log.q[:log.n, 3] > soft_upper)[0])
+    assert result.fault.quantity == "position" and result.fault.joint == 3
+    assert result.fault.tick == first == log.n - 1
+    assert result.fault.limit == pytest.approx(soft_upper)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_a_non_finite_command_trips_in_its_tick_and_never_reaches_the_backend(bad):
+    extra = np.zeros((50, 7))
+    extra[17, 2] = bad
+    arm = _arm()
+    result = ControlLoop(arm, DYN).run(Scripted(extra), 50)
+    assert result.fault.quantity == "non_finite" and result.fault.tick == 17
+    assert result.fault.joint == 2
+    assert np.isfinite(np.array(arm.sent)).all()
+
+
+def test_realtime_request_and_restore_in_a_child_process():
+    import multiprocessing as mp
+
+    ctx = mp.get_context("fork")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_realtime_roundtrip, args=(child,))
+    proc.start()
+    grant, during, after = parent.recv()
+    proc.join(10)
+    # whatever was granted is what the process had, and restore() undoes it
+    assert during["fifo"] == grant.sched_fifo and during["gc_enabled"] is False
+    assert after["fifo"] is False and after["gc_enabled"] is True and after["frozen"] == 0
+    if not grant.sched_fifo:
+        assert any("SCHED_FIFO" in e for e in grant.errors)
+
+
+def _realtime_roundtrip(conn):
+    import gc
+    import os
+
+    from wamctl.rt import request_realtime, restore
+
+    def snapshot():
+        return {"fifo": os.sched_getscheduler(0) == os.SCHED_FIFO, "gc_enabled": gc.isenabled(),
+                "frozen": gc.get_freeze_count()}
+
+    grant = request_realtime(10)
+    during = snapshot()
+    restore()
+    conn.send((grant, during, snapshot()))
