@@ -97,6 +97,17 @@ def tracking_error(log: Any, period: float) -> float:
     return float(np.abs(ref.q[skip:] - log.q[skip:log.n]).max())
 
 
+def fifo_priority(text: str) -> int:
+    """``--priority``: an integer in 1..99."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"must be in 1..99, got {value}")
+    return value
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "loop", help="wall-clock control loop timing (tracking + safety on the sim backend)",
@@ -105,7 +116,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="how long the wall-clock loop runs [s] (default 10)")
     parser.add_argument("--spin", type=float, default=200e-6,
                         help="busy-wait before each deadline [s] (default 0.0002; 0 = sleep only)")
-    parser.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority (default 80)")
+    parser.add_argument("--priority", type=fifo_priority, default=80,
+                        help="SCHED_FIFO priority 1..99 (default 80)")
     add_backend_arguments(parser, realtime_default=True)
     parser.set_defaults(func=run)
 
