@@ -113,6 +113,7 @@ class MujocoBackend(Backend):
         self._finite = np.zeros(N_JOINTS, dtype=bool)
         self._ticks = 0                       # control periods simulated since reset
         self._wall_start = 0.0                # realtime: monotonic time at tick 0
+        self._anchor_pending = False          # realtime: re-anchor at the next read
         self._overruns = 0
         self._stale = False                   # data's derived quantities lag qpos/qvel
         self._viewer: Any = None
@@ -163,6 +164,11 @@ class MujocoBackend(Backend):
                 f"{self._unstable.message} (activate() refused until reset())")
         self._advance_to_wall_clock()     # simulate the limp arm up to now first
         self._tau[:] = 0.0
+        # Phase-lock the simulated periods to the caller's reads: the first read()
+        # after activation re-anchors the wall clock, and later reads round to the
+        # nearest period, so a loop waking a few µs early or late on its deadlines
+        # still gets exactly one simulated period per tick (never 0 then 2).
+        self._anchor_pending = True
 
     def _deactivate(self) -> None:
         self._advance_to_wall_clock()
@@ -247,7 +253,11 @@ class MujocoBackend(Backend):
     def _advance_to_wall_clock(self) -> None:
         if not self.realtime or self.fault is not None or self._lifecycle is Lifecycle.CLOSED:
             return
-        due = int((time.monotonic() - self._wall_start) / self.period) - self._ticks
+        now = time.monotonic()
+        if self._anchor_pending:
+            self._anchor_pending = False
+            self._wall_start = now - self._ticks * self.period
+        due = round((now - self._wall_start) / self.period) - self._ticks
         if due <= 0:
             return
         limit = max(1, int(MAX_CATCH_UP / self.period))
