@@ -18,8 +18,9 @@ from wamctl.backend import Status, create_backend
 from wamctl.errors import CommunicationError
 from wamctl.robot import HOME, JOINT_LOWER, JOINT_UPPER, N_JOINTS
 
-#: Generous deadlines: the machine is shared, the emulator is a Python thread.
-TEST_OPTIONS = dict(zeroing="home", wake_time=0.02, reply_timeout=0.01, safety_poll_ticks=1,
+#: Generous deadlines: the machine is shared and the emulator is a Python thread;
+#: fault latencies are counted in ticks, so they do not depend on these.
+TEST_OPTIONS = dict(zeroing="home", wake_time=0.02, reply_timeout=0.05, safety_poll_ticks=1,
                     query_timeout=0.2, probe_timeout=0.1, activate_timeout=2.0)
 RECEIVE_CATEGORIES = ("position_replies", "late_replies", "duplicate_replies", "property_replies",
                       "unexpected", "malformed", "error_frames")
@@ -279,11 +280,11 @@ def test_each_fault_is_detected_within_two_ticks_and_stops_torques(rig, kind):
 
 
 def test_late_replies_are_told_from_silence(rig):
-    # a paced loop, as the real one: replies 8 ms late arrive after the 4 ms
-    # deadline but before the next request 15 ms later
-    r = fault_rig(rig, reply_timeout=0.004)
-    r.wam.delay_replies(6, 0.008)
-    assert ticks_to_fault(r.backend, pace=0.015) <= 2
+    # a paced loop, as the real one: replies 40 ms late arrive after the 20 ms
+    # deadline but before the next request 80 ms later
+    r = fault_rig(rig, reply_timeout=0.02)
+    r.wam.delay_replies(6, 0.04)
+    assert ticks_to_fault(r.backend, pace=0.08) <= 2
     assert r.backend.fault.kind == "late_reply" and r.backend.fault.joint == 5
     assert r.backend.stats.late_replies >= 1
     assert wait_for(lambda: torques_stopped(r.wam))

@@ -3,7 +3,10 @@ the ``emulate`` command, and the ball's UDP stream."""
 from __future__ import annotations
 
 import argparse
+import gc
+import json
 import socket
+import sys
 import threading
 import time
 import uuid
@@ -26,7 +29,7 @@ from wamctl.dynamics import ArmDynamics
 from wamctl.errors import ConfigError
 from wamctl.robot import KD_SL, KP_SL, N_JOINTS, START
 
-OPTIONS = dict(zeroing="home", wake_time=0.02, reply_timeout=0.01, query_timeout=0.2,
+OPTIONS = dict(zeroing="home", wake_time=0.02, reply_timeout=0.05, query_timeout=0.2,
                probe_timeout=0.1, activate_timeout=2.0)
 
 
@@ -332,3 +335,39 @@ def test_the_virtual_wam_publishes_the_simulated_ball_to_the_backend():
         physics.close()
         wam_bus.shutdown()
         host_bus.shutdown()
+
+
+# -- the CLI commands on --backend can ----------------------------------------------------------
+def test_status_and_move_drive_the_emulator_with_backend_can(capsys, monkeypatch):
+    """``wamctl status`` and ``wamctl move`` with ``--backend can`` against ``wamctl emulate``:
+    both ends in this process on one ``virtual`` channel (threads), exactly as the
+    commands build them from their options."""
+    from drivers.can import backend as can_backend
+    from wamctl.cli import main
+
+    # Functional, not timed: two real-time ends share this interpreter (and its
+    # collector) with the rest of the test session, so allow 25 periods (50 ms) per reply.
+    monkeypatch.setattr(can_backend, "REPLY_TIMEOUT_FRACTION", 25.0)
+    gc.collect()
+    previous = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)     # two real-time ends in one interpreter (control-loop.md)
+    channel = f"cli-{uuid.uuid4().hex}"
+    emulator = threading.Thread(target=main, daemon=True, args=(
+        ["emulate", "-i", "virtual", "-c", channel, "--activate", "--zeroed", "--seconds", "15"],))
+    emulator.start()
+    can_options = ["--backend", "can", "-i", "virtual", "-c", channel]
+    try:
+        deadline = time.monotonic() + 5.0
+        while main(["status", *can_options, "--json"]) != 0:   # until the emulator answers
+            assert time.monotonic() < deadline, capsys.readouterr()
+            time.sleep(0.1)
+        capsys.readouterr()
+        assert main(["move", "start", *can_options, "--yes"]) == 0, capsys.readouterr()
+        capsys.readouterr()
+        assert main(["status", *can_options, "--json"]) == 0
+        report = json.loads(capsys.readouterr().out)
+    finally:
+        sys.setswitchinterval(previous)
+    q = np.array([row["q_rad"] for row in report["joints"]])
+    np.testing.assert_allclose(q, START, atol=5e-3)
+    assert report["backend"]["backend"] == "can" and report["backend"]["safety_mode"] == "ACTIVE"

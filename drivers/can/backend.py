@@ -54,6 +54,12 @@ kind               cause                                                 detecte
 
 (N = ``max_missed``, default 2; k = ``safety_poll_ticks``, default 5.)
 
+Replies carry no sequence number, so "late" means: arrived after the deadline
+but before the next request (it is then drained and counted at the start of
+the next tick). A reply later than a whole tick is indistinguishable from the
+next tick's; the state is then one period old without a fault. Real pucks
+answer within ~0.1 ms of the request, so this matters only on an overloaded bus.
+
 Every received frame is counted in exactly one category of
 :attr:`CanBackend.stats`; nothing that arrives can make the receive path raise.
 """
@@ -77,6 +83,10 @@ from wamctl.robot import HOME, N_JOINTS
 from . import protocol as p
 from .ball_udp import BallPositionSource
 
+#: Default deadline for the position replies, as a fraction of the period: the
+#: 7-DOF exchange needs ~0.85 ms of a 1 Mbit/s bus (WAM manual), so half of a
+#: 2 ms period leaves the rest for the controller.
+REPLY_TIMEOUT_FRACTION = 0.5
 #: libbarrett's joint velocity low-pass cut-off [rad/s] (``wam7w.conf``).
 VELOCITY_CUTOFF = 180.0
 #: Pause between successive wake-ups, so transceivers resetting together do
@@ -201,7 +211,7 @@ class CanBackend(Backend):
         :meth:`close`.
     reply_timeout : float, optional
         Deadline for the position replies after the request [s]
-        (default ``period / 2``).
+        (default ``REPLY_TIMEOUT_FRACTION * period`` = ``period / 2``).
     max_missed : int
         Consecutive missing replies of one puck that make a fault (default 2).
     safety_poll_ticks : int
@@ -263,7 +273,8 @@ class CanBackend(Backend):
                              f"{max_missed} and {safety_poll_ticks}")
         self.interface, self.channel, self.bitrate = interface, channel, bitrate
         self.ball_udp = ball_udp
-        self.reply_timeout = 0.5 * self.period if reply_timeout is None else float(reply_timeout)
+        self.reply_timeout = (REPLY_TIMEOUT_FRACTION * self.period if reply_timeout is None
+                              else float(reply_timeout))
         if not self.reply_timeout > 0:
             raise ValueError(f"reply_timeout must be > 0 s, got {reply_timeout}")
         self.max_missed = int(max_missed)
@@ -353,19 +364,8 @@ class CanBackend(Backend):
         return self._bus
 
     def _send(self, can_id: int, data: bytes) -> bool:
-        """Send one frame; on failure record a fault (never raises)."""
-        bus = self._bus
-        if bus is None:
-            return False
-        try:
-            bus.send(can.Message(arbitration_id=can_id, data=data, is_extended_id=False),
-                     timeout=self.period)
-        except (can.CanError, OSError) as err:
-            self.stats.send_failures += 1
-            self._trip(*self._classify_bus_failure("send", err))
-            return False
-        self.stats.frames_sent += 1
-        return True
+        """Send one standard frame; on failure record a fault (never raises)."""
+        return self._send_message(can.Message(arbitration_id=can_id, data=data, is_extended_id=False))
 
     def _send_message(self, message: can.Message) -> bool:
         bus = self._bus
