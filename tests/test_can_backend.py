@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from drivers.can import CanBackend, HeldArm, VirtualWam
 from drivers.can import protocol as p
 from drivers.can.backend import CAN_ERR_ACK, CanStatistics
+from drivers.can.virtual_wam import JOINT_ENCODER_COUNTS
 from wamctl.backend import Status, create_backend
 from wamctl.errors import CommunicationError
 from wamctl.robot import HOME, JOINT_LOWER, JOINT_UPPER, N_JOINTS
@@ -188,6 +189,9 @@ def test_positions_round_trip_through_counts(rig, joint_encoders):
         state = r.backend.read()
         assert r.backend.read_status() is Status.OK
         assert_within_one_count(state.q, q, cts)
+        if joint_encoders:   # pucks 1-4 also report their joint encoders
+            expected = np.floor(q[:4] * np.array(JOINT_ENCODER_COUNTS[:4]) / (2 * np.pi))
+            assert r.backend.joint_encoder_counts[:4].tolist() == expected.tolist()
     assert r.backend.stats.position_replies == N_JOINTS * r.backend.stats.cycles
 
 
@@ -290,7 +294,7 @@ def test_late_replies_are_told_from_silence(rig):
     assert wait_for(lambda: torques_stopped(r.wam))
 
 
-def test_idle_with_the_default_poll_is_detected_within_k_plus_one_ticks(rig):
+def test_idle_with_a_sparser_poll_is_detected_within_k_plus_one_ticks(rig):
     r = fault_rig(rig, safety_poll_ticks=5)
     r.wam.press("idle")
     assert ticks_to_fault(r.backend) <= 6

@@ -18,6 +18,14 @@ Start-up (:meth:`CanBackend.open`), as libbarrett's ProductManager/LowLevelWam:
    ``home`` and the position is defined there (SET P on each puck, ZERO = 1);
 6. MODE = IDLE to group 4; one position cycle fills the state.
 
+Then ``activate()`` checks the pucks are still READY, waits for the pendant's
+Shift+Activate (the operator is told; ``activate_timeout``), sends zero
+torques and MODE = TORQUE to group 4 (as libbarrett's wrist programs do; the
+safety module itself keeps the motors off unless it is active).
+``deactivate()`` sends zero torques and MODE = IDLE to group 4; ``close()``
+does the same and shuts the bus down (unless it was passed in). After an
+E-stop the pucks reset: close and open again.
+
 One control tick (``read`` then ``write``)::
 
     read:  drain frames that arrived between ticks (late replies, the safety
@@ -52,7 +60,7 @@ kind               cause                                                 detecte
 ``bad_command``    a non-finite or misshapen torque command              at once
 =================  ====================================================  =========
 
-(N = ``max_missed``, default 2; k = ``safety_poll_ticks``, default 5.)
+(N = ``max_missed``, default 2; k = ``safety_poll_ticks``, default 1.)
 
 Replies carry no sequence number, so "late" means: arrived after the deadline
 but before the next request (it is then drained and counted at the start of
@@ -215,8 +223,10 @@ class CanBackend(Backend):
     max_missed : int
         Consecutive missing replies of one puck that make a fault (default 2).
     safety_poll_ticks : int
-        Ask the safety puck's MODE every this many ticks (default 5: 10 ms at
-        500 Hz, the gap Barrett asks between safety-board messages).
+        Ask the safety puck's MODE every this many ticks (default 1, so a
+        Shift-idle is seen within 2 ticks; it adds 2 short frames per tick,
+        ~170 bits). Raise it if a safety board objects to being read at the
+        loop rate: Shift-idle is then seen within k + 1 ticks.
     velocity_fault, torque_fault : float
         Safety puck limits set at start-up: elbow speed [m/s] (VL2) and motor
         torque [N m] at IPNM 2700 (TL2); warnings at 90 %.
@@ -256,7 +266,7 @@ class CanBackend(Backend):
     def __init__(self, interface: str | None = None, channel: Any = None, bitrate: int | None = None,
                  ball_udp: str | None = None, period: float = 0.002, *,
                  bus: can.BusABC | None = None, reply_timeout: float | None = None,
-                 max_missed: int = 2, safety_poll_ticks: int = 5,
+                 max_missed: int = 2, safety_poll_ticks: int = 1,
                  velocity_fault: float = DEFAULT_VELOCITY_FAULT,
                  torque_fault: float = DEFAULT_TORQUE_FAULT, zeroing: str = "prompt",
                  home: np.ndarray = HOME, transmission: p.Transmission = p.WAM7_TRANSMISSION,
@@ -957,6 +967,12 @@ class CanBackend(Backend):
         return Status.OK
 
     # ------------------------------------------------------------ capabilities
+    @property
+    def joint_encoder_counts(self) -> np.ndarray:
+        """Raw joint-encoder counts of the last cycle, shape (7,) (0 for pucks without
+        one, ROLE bit 0x4000; libbarrett's ``joint_encoder_counts`` give counts/rev)."""
+        return self._joint_counts.copy()
+
     def ball_position(self) -> np.ndarray | None:
         """Latest ball position [m] from the UDP stream (see :mod:`drivers.can.ball_udp`),
         or None when none arrived in the last 0.1 s. Opens the listener on first use."""

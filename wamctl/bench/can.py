@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from ..cli.common import period_seconds, positive_float
+from ..cli.common import period_seconds, positive_float, positive_int
 
 #: The WAM's bus speed [bit/s].
 BUS_BITRATE = 1_000_000
@@ -60,8 +60,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="measurement time [s] (default 5)")
     parser.add_argument("--period", type=period_seconds, default=0.002,
                         help="control period [s] (default 0.002 = 500 Hz)")
-    parser.add_argument("--safety-poll-ticks", type=int, default=5, metavar="K",
-                        help="GET MODE to the safety puck every K ticks (default 5)")
+    parser.add_argument("--safety-poll-ticks", type=positive_int, default=1, metavar="K",
+                        help="GET MODE to the safety puck every K ticks (default 1, the backend's)")
     parser.add_argument("--no-rt", dest="rt", action="store_false",
                         help="do not try SCHED_FIFO + mlockall (default: try, as the control loop does)")
     parser.set_defaults(func=run)
