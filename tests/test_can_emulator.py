@@ -103,6 +103,33 @@ def test_idle_pucks_brake_the_arm():
     braked.close()
 
 
+def test_clock_pacing_follows_the_wall_clock_and_drops_stale_torques():
+    wam_bus, host_bus = virtual_pair()
+    arm = HeldArm()
+    wam = VirtualWam(wam_bus, arm, pacing="clock", zeroed=True, awake=True).start()
+    backend = CanBackend(bus=host_bus, **OPTIONS)
+    try:
+        backend.open()
+        wam.press("activate")
+        backend.activate()
+        start_steps, start = arm.steps, time.monotonic()
+        for _ in range(20):                 # torques keep coming for 20 ticks ...
+            backend.read()
+            backend.write(np.full(N_JOINTS, 0.3))
+            time.sleep(0.002)
+        assert np.any(arm.last_tau != 0.0)
+        time.sleep(0.2)                     # ... then stop: the emulator keeps time
+        elapsed = time.monotonic() - start
+        steps = arm.steps - start_steps
+        assert 0.5 * elapsed / arm.period < steps <= elapsed / arm.period + 2
+        assert np.all(arm.last_tau == 0.0), "a torque older than HOLD_TIMEOUT must not be held"
+    finally:
+        backend.close()
+        wam.stop()
+        wam_bus.shutdown()
+        host_bus.shutdown()
+
+
 # -- scenes ---------------------------------------------------------------------------------
 def test_scene_resolution(tmp_path):
     assert resolve_scene(None) is None and resolve_scene("stand") is None
