@@ -313,6 +313,9 @@ class CanBackend(Backend):
         # property replies awaited by start-up / activate: (node, prop) -> value
         self._pending: dict[tuple[int, int], int | None] = {}
         self._safety_mode_prop: int | None = None   # known once the safety puck is identified
+        #: position reply ID (puck j+1 -> group 3) -> joint j
+        self._position_reply_joint = {p.reply_id(node, p.Group.POSITION_REPLY): node - 1
+                                      for node in p.WAM_PUCK_IDS}
         self._mode_prop = 0
         # the position cycle
         self._cycle_open = False
@@ -330,7 +333,8 @@ class CanBackend(Backend):
         # conversions filled at start-up
         self._rad_per_count = np.ones(N_JOINTS)
         self._ipnm = np.ones(N_JOINTS)
-        self._torque_frames: list[tuple[int, np.ndarray, np.ndarray]] = []
+        #: (CAN ID, joints, their slots) of each packed-torque frame
+        self._torque_frames: list[tuple[int, list[int], list[int]]] = []
         self._get_p: can.Message | None = None
         self._get_mode: can.Message | None = None
         self._t_prop = 0
@@ -412,6 +416,11 @@ class CanBackend(Backend):
         stats = self.stats
         stats.frames_received += 1
         try:
+            joint = self._position_reply_joint.get(msg.arbitration_id)
+            if joint is not None and not (msg.is_error_frame or msg.is_extended_id
+                                          or msg.is_remote_frame or msg.is_fd):
+                self._on_position(joint, msg.data)   # the hot path: 7 per tick
+                return
             if msg.is_error_frame:
                 stats.error_frames += 1
                 self._on_error_frame(msg)
@@ -711,8 +720,7 @@ class CanBackend(Backend):
                 raise CommunicationError(f"can: two pucks in torque group {int(group)} share a PIDX "
                                          f"({[(j + 1, s + 1) for j, s in zip(joints, slots)]})")
             if joints:
-                frames.append((p.encode_id(p.HOST_ID, group, to_group=True),
-                               np.array(joints), np.array(slots)))
+                frames.append((p.encode_id(p.HOST_ID, group, to_group=True), joints, slots))
         covered = sorted(j for _, joints, _ in frames for j in joints)
         if covered != list(range(N_JOINTS)):
             raise CommunicationError(f"can: every joint puck must be in exactly one torque group "
@@ -956,11 +964,12 @@ class CanBackend(Backend):
             units = p.motor_torque_to_puck(self.transmission.j2mt @ command, self._ipnm)
         else:
             units = np.zeros(N_JOINTS, dtype=np.int64)
+        values = units.tolist()
         slots = [0, 0, 0, 0]
         for can_id, joints, slot_index in self._torque_frames:
             slots[:] = (0, 0, 0, 0)
             for j, s in zip(joints, slot_index):
-                slots[s] = int(units[j])
+                slots[s] = values[j]
             self._send(can_id, p.pack_torques(slots, self._t_prop))
         if self._fail_if_tripped():
             return Status.ERROR

@@ -376,6 +376,10 @@ class VirtualWam:
         self.transmission = p.WAM7_TRANSMISSION
         self.stats = EmulatorStatistics()
         self._counts_now: np.ndarray | None = None
+        try:   # the ID of P shared by all motor pucks (None: firmware without a table)
+            self._position_prop: int | None = p.motor_properties(motor_firmware)["P"]
+        except p.UnsupportedFirmwareError:
+            self._position_prop = None
         cts = cts or (DEFAULT_CTS,) * N_JOINTS
         status = p.PuckStatus.READY if awake else p.PuckStatus.RESET
         self.pucks: dict[int, VirtualMotorPuck] = {}
@@ -575,6 +579,9 @@ class VirtualWam:
         except p.MalformedFrameError:
             self.stats.malformed += 1
             return
+        if to_group and message.value is None and message.prop == self._position_prop:
+            self._reply_positions(destination)   # the cyclic GET P: the hot path
+            return
         addressed = self._addressed(destination, to_group)
         if not addressed:
             self.stats.ignored += 1
@@ -624,6 +631,19 @@ class VirtualWam:
         value = max(p.INT32_MIN, min(p.INT32_MAX, int(value)))
         self._send(can.Message(arbitration_id=p.reply_id(node, p.Group.PROPERTY_REPLY),
                                data=p.encode_reply(prop, value, length), is_extended_id=False))
+
+    def _reply_positions(self, group: int) -> None:
+        """Every ready puck of ``group`` answers a group GET P on group 3."""
+        answered = False
+        for puck in self.pucks.values():
+            if group in puck.groups and puck.status is p.PuckStatus.READY \
+                    and puck.powered and not puck.silent:
+                self.stats.property_gets += 1
+                self.stats.position_requests += 1
+                self._reply_position(puck)
+                answered = True
+        if not answered:
+            self.stats.ignored += 1
 
     def _reply_position(self, puck: VirtualMotorPuck) -> None:
         j = puck.node - 1
