@@ -348,6 +348,28 @@ def test_garbage_error_frames_fault_but_never_raise(rig):
     assert category_sum(r.backend.stats) == r.backend.stats.frames_received
 
 
+def test_a_flood_cannot_stall_the_tick(rig):
+    r = fault_rig(rig)
+    r.wam.send_garbage(5000, seed=9)     # more than 5 ticks can take (2 x FRAME_BUDGET each)
+    durations = []
+    for _ in range(5):
+        start = time.monotonic()
+        tick(r.backend)
+        durations.append(time.monotonic() - start)
+    # each tick takes its budget of queued frames, then gives up at the deadline
+    assert max(durations) < 1.0, durations
+    assert category_sum(r.backend.stats) == r.backend.stats.frames_received
+
+
+def test_an_impossible_safety_mode_is_malformed(opened_backend):
+    backend = opened_backend
+    before = backend.stats.malformed, backend.stats.property_replies
+    backend._dispatch(can.Message(arbitration_id=p.reply_id(p.SAFETY_PUCK_ID, p.Group.PROPERTY_REPLY),
+                                  data=p.encode_reply(8, 7, length=4), is_extended_id=False))
+    assert (backend.stats.malformed, backend.stats.property_replies) == (before[0] + 1, before[1])
+    assert backend.safety_mode is not None and backend.safety_mode != 7
+
+
 frames = st.builds(
     lambda can_id, extended, remote, error, fd, data: can.Message(
         arbitration_id=can_id & (0x1FFFFFFF if extended else 0x7FF), is_extended_id=extended,

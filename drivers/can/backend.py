@@ -95,6 +95,10 @@ from .ball_udp import BallPositionSource
 #: 7-DOF exchange needs ~0.85 ms of a 1 Mbit/s bus (WAM manual), so half of a
 #: 2 ms period leaves the rest for the controller.
 REPLY_TIMEOUT_FRACTION = 0.5
+#: Most frames taken from the receive queue without waiting, per drain or after
+#: a deadline: a full 1 Mbit/s bus carries ~15 frames per 2 ms tick, so this
+#: only bites when something floods the bus (which must not stall the loop).
+FRAME_BUDGET = 256
 #: libbarrett's joint velocity low-pass cut-off [rad/s] (``wam7w.conf``).
 VELOCITY_CUTOFF = 180.0
 #: Pause between successive wake-ups, so transceivers resetting together do
@@ -129,6 +133,8 @@ _ERROR_CLASS_NAMES = {
     CAN_ERR_BUSOFF: "bus off", CAN_ERR_BUSERROR: "bus error", CAN_ERR_RESTARTED: "controller restarted",
 }
 
+#: The values the safety puck's MODE can take.
+SAFETY_MODES = frozenset(int(m) for m in p.SafetyMode)
 #: The ZERO flag value meaning "the host defined the position since power-up".
 ZEROED = 1
 #: Zeroing policies (see :class:`CanBackend`).
@@ -476,19 +482,18 @@ class CanBackend(Backend):
         if message.value is None:  # a GET sent to a group: another host's request
             self.stats.unexpected += 1
             return
+        safety_mode = source == p.SAFETY_PUCK_ID and message.prop == self._safety_mode_prop
+        if safety_mode and message.value not in SAFETY_MODES:
+            self.stats.malformed += 1
+            return
         self.stats.property_replies += 1
         key = (source, message.prop)
         if key in self._pending:
             self._pending[key] = message.value
-        if source == p.SAFETY_PUCK_ID and message.prop == self._safety_mode_prop:
-            self._on_safety_mode(message.value)
+        if safety_mode:
+            self._on_safety_mode(p.SafetyMode(message.value))
 
-    def _on_safety_mode(self, value: int) -> None:
-        try:
-            mode = p.SafetyMode(value)
-        except ValueError:
-            self.stats.malformed += 1
-            return
+    def _on_safety_mode(self, mode: p.SafetyMode) -> None:
         self.safety_mode = mode
         if mode is p.SafetyMode.ESTOP:   # a fault in any state: the pucks are unpowered
             self._trip("estop", "can: E-STOP pressed (safety puck MODE = E-stop); motor power is "
@@ -549,18 +554,25 @@ class CanBackend(Backend):
             self.stats.send_failures += 1
 
     def _drain(self) -> None:
-        """Dispatch everything already received (non-blocking)."""
-        while True:
+        """Dispatch what has already arrived (non-blocking). At most
+        :data:`FRAME_BUDGET` frames: a flooded bus cannot stall the tick; the
+        rest waits for the next one."""
+        for _ in range(FRAME_BUDGET):
             msg = self._receive(0.0)
             if msg is None:
                 return
             self._dispatch(msg)
 
     def _wait(self, done: Callable[[], bool], deadline: float) -> bool:
-        """Dispatch frames until ``done()`` or ``deadline`` (monotonic) is passed; frames
-        already queued at the deadline are still taken."""
+        """Dispatch frames until ``done()`` or ``deadline`` (monotonic) is passed; up
+        to :data:`FRAME_BUDGET` frames already queued at the deadline are still taken."""
+        after_deadline = 0
         while not done():
             remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                if after_deadline >= FRAME_BUDGET:
+                    return False
+                after_deadline += 1
             msg = self._receive(max(remaining, 0.0))
             if msg is None:
                 if remaining <= 0.0 or self._pending_fault is not None:
@@ -820,11 +832,8 @@ class CanBackend(Backend):
         self._raise_if_tripped()
 
     def _read_safety_mode(self) -> p.SafetyMode:
-        value = self._query([p.SAFETY_PUCK_ID], "MODE")[p.SAFETY_PUCK_ID]
-        try:
-            self.safety_mode = p.SafetyMode(value)
-        except ValueError:
-            raise CommunicationError(f"can: safety puck MODE = {value} (expected 0, 1 or 2)") from None
+        # an out-of-range MODE is dropped as malformed by the receive path
+        self.safety_mode = p.SafetyMode(self._query([p.SAFETY_PUCK_ID], "MODE")[p.SAFETY_PUCK_ID])
         return self.safety_mode
 
     def _deactivate(self) -> None:
