@@ -26,8 +26,8 @@ What it emulates
 Physics
 -------
 Positions come from an :class:`ArmPhysics`: :class:`MujocoArm` (MuJoCo, the
-same scenes as ``--backend sim``) or :class:`HeldArm` (holds whatever pose it
-is given; protocol tests). Received torques drive it after the transmission
+same scenes as ``--backend sim``) or :class:`HeldArm` (goes exactly where it
+is put, at rest or at a constant velocity; protocol tests). Received torques drive it after the transmission
 (``tau_j = J2MP^T tau_m``, ``tau_m = units / IPNM``); a puck not in TORQUE
 mode applies none and brakes resistively (extra joint damping
 ``k diag(J2MP^T J2MP)``, implicit in MuJoCo's Euler integrator). Two pacings:
@@ -39,8 +39,8 @@ mode applies none and brakes resistively (extra joint damping
     torques arrive, time stands still.
 ``"clock"``
     Periods are simulated as the wall clock passes, holding the last torques
-    (zero after ``hold_timeout`` without a frame, as a watchdog would), like a
-    real arm that never stops.
+    (zero after :data:`HOLD_TIMEOUT` without a frame, as a watchdog would),
+    like a real arm that never stops.
 
 Reported positions are ``floor(J2MP q CTS / 2 pi) + offset`` counts, where
 ``offset`` is set by the host's P writes; at power-up (``zeroed=False``) the
