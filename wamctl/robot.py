@@ -94,8 +94,11 @@ KD_SL = np.array([7.0, 15.0, 5.0, 2.5, 0.3, 0.3, 0.05])
 KP_LIBBARRETT = np.array([900.0, 2500.0, 600.0, 500.0, 50.0, 50.0, 8.0])
 KD_LIBBARRETT = np.array([10.0, 20.0, 5.0, 2.0, 0.5, 0.5, 0.05])
 
-#: Damping-stop gain [N m s/rad]: tau = -K_stop * dq (+ gravity).
-KD_STOP = np.array([20.0, 20.0, 10.0, 10.0, 1.0, 1.0, 0.2])
+#: Damping-stop gain [N m s/rad]: tau = g(q) - K_stop * dq. Each joint's braking
+#: time constant M_jj / K_stop stays at several 2 ms ticks (the light wrist:
+#: M_66 ~ 2.4e-3 kg m^2, so 0.5 gives ~5 ms), so the stop is well damped in
+#: discrete time and its own torque stays inside the torque-rate limits.
+KD_STOP = np.array([20.0, 20.0, 10.0, 10.0, 0.5, 0.5, 0.05])
 
 #: libbarrett's home (zeroing) pose [rad], wam7w zerocal.
 HOME = np.array([0.0, -2.0, 0.0, 3.13, 0.0, 0.0, 0.0])
