@@ -1,0 +1,389 @@
+"""The Ball-in-a-Cup world: the WAM with a cup on its tool plate and a ball on a string.
+
+The scene is built as a :class:`mujoco.MjSpec` from the one arm model
+(:data:`wamctl.model.WAM7_XML`), so the simulated arm is the controller's arm.
+Everything task-specific is added here, in code, from :class:`BallCupConfig`:
+
+* the floor and the 0.8 m pedestal of the simulator's default scene;
+* a **cup** fixed to ``link7`` beside the tool plate, its axis vertical when
+  the arm is in the start pose :data:`wamctl.robot.START` (so the string hangs
+  straight down through its rest configuration and the ball starts still);
+* a **string** of ``n_segments`` capsules, 0.40 m long (Kober & Peters 2008,
+  §3.4): the first segment ``B0`` is welded under the cup base, each further
+  segment hangs from the previous one by a pair of hinges (a universal
+  joint) with damping 1e-3 N m s/rad and armature 1e-4 kg m² (ten times the
+  1e-5 of shared/reference/ballcup-models.md §6.3, which was not enough for
+  this 40 cm string at a 2 ms step; see below);
+* the **ball**, a body named ``ball`` welded to the last segment *beyond* its
+  end (centre one ball radius past the string's end, so it never overlaps the
+  string);
+* sites ``cup_rim`` (rim centre: on the cup axis, in the rim plane) and
+  ``cup_bottom`` (centre of the inner floor).
+
+Sizes (all SI: m, kg)
+---------------------
+``cup_inner_radius = 0.042``, ``cup_depth = 0.09``
+    A children's ball-in-a-cup toy cup: Kober's toy is not measured in the
+    paper; this is a drinking-cup size that a 4 cm ball enters with 2.2 cm of
+    radial play. The public WAM simulations use a smaller cup (inner radius
+    ≈ 3.35 cm, depth 8.3 cm), which accepts the ball only within 1.35 cm of
+    the axis.
+``ball_radius = 0.02``, ``ball_mass = 0.020``
+    A 4 cm wooden ball: (4/3)π(0.02 m)³ × 600 kg/m³ ≈ 20 g (public sims:
+    15–24 g).
+``string_length = 0.40``, string mass 2 g, 15 segments
+    Kober & Peters' 40 cm string, from the knot under the cup to the ball's
+    surface; a cotton string of that length weighs 0.5–2 g, and the heavier end
+    keeps the segments' inertia away from MuJoCo's stability margin.
+
+Speed and stability
+-------------------
+The chain's mass matrix is dense, so the cost per physics step grows roughly
+with the cube of the string's degrees of freedom. Measured here (mujoco 4.0.1,
+one core, ``mj_step`` only, per 2 ms control tick): 10 segments 23 µs, **15
+segments 34 µs (≈58× real time)**, 20 segments 51 µs at a 2 ms physics step;
+twice that at 1 ms. Stability was tested with violent swings (libbarrett's
+stiff PD tracking ``START + A sin(2π f t)``, torques clipped): the study's
+joint 2/4/6 swing at 1, 1.5 and 2× amplitude at 1.2 Hz, and all seven joints
+at 90 % of their velocity limits at 0.8–2 Hz:
+
+* damping 1e-3 + armature 1e-5 (the study's choice): unstable at 2 ms for
+  1.5–2× amplitude and for 10/15/20 segments in the all-joint swing; stable
+  at 1 ms up to 2× on joints 2/4/6 but not for the all-joint swing at 2 Hz;
+* damping 1e-2: stable, but it damps the ball's pendulum swing (time constant
+  ≈ 0.7 s), which a real string does not;
+* **damping 1e-3 + armature 1e-4** (the default): stable in every case at
+  2 ms and 1 ms for 10/15/20 segments, and the pendulum mode is almost
+  undamped. The armature adds 1e-4 kg m² to each hinge: 3 % of the ball's
+  inertia about the knot, so the swing is hardly changed; it slows the whip
+  of the last segments a little.
+
+Hence the defaults: 15 segments (28 string DoF), physics step 2 ms (one step
+per 500 Hz control period). ``tests/test_ballcup_scene.py`` keeps the two
+violent swings and checks that the warning counter does fire on a variant
+without damping and armature at 10 ms. The string does not collide with
+anything (it would pass through the cup wall rather than drape over it); the
+ball collides with the cup, the arm, the stand and the floor.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from wamctl import robot
+from wamctl.model import WAM7_XML
+
+#: Body names used by the task and its tests.
+CUP_BODY = "cup"
+BALL_BODY = "ball"
+#: Site names: the rim centre and the centre of the cup's inner floor.
+RIM_SITE = "cup_rim"
+BOTTOM_SITE = "cup_bottom"
+#: The arm's link the cup is fixed to, and the tool-plate site on it.
+WRIST_BODY = "link7"
+TOOL_SITE = "tool"
+
+#: Collision bits: the arm (from wam7.xml) has contype 0 / conaffinity 1; the
+#: ball has contype 1 so it touches the arm, cup, stand and floor.
+_COLLIDE_PASSIVE = (0, 1)   # (contype, conaffinity) of the cup: hit by the ball only
+_COLLIDE_ACTIVE = (1, 1)    # the ball, floor and stand
+_NO_COLLISION = (0, 0)      # the string, visual helpers
+
+#: Number of boxes approximating the cup's cylindrical wall.
+CUP_WALL_PIECES = 16
+
+
+@dataclass(frozen=True)
+class BallCupConfig:
+    """Physical parameters of the Ball-in-a-Cup scene (SI units: m, kg, s).
+
+    Attributes
+    ----------
+    string_length : float
+        From the knot under the cup base to the ball's surface [m].
+    n_segments : int
+        Capsules in the string, including the welded first segment ``B0``.
+    string_mass : float
+        Whole string [kg], split equally over the segments.
+    string_radius : float
+        Capsule radius [m] (visual only: the string has no contacts).
+    string_damping : float
+        Viscous damping of every string hinge [N m s/rad].
+    string_armature : float
+        Armature of every string hinge [kg m²]; regularises the tiny segment
+        inertia (≈1e-8 kg m²) that otherwise makes the chain diverge.
+    ball_radius, ball_mass : float
+        [m], [kg].
+    cup_inner_radius, cup_depth, cup_wall, cup_mass : float
+        Inner radius and inner depth (inner floor to rim plane) [m], wall and
+        base thickness [m], cup plus mount mass [kg].
+    cup_offset : float
+        Distance from the tool plate's centre to the cup axis along the tool
+        z axis [m] (the cup is held beside the plate by a short mount).
+    physics_dt : float
+        MuJoCo timestep [s] written into the model (``<option timestep>``);
+        must divide the control period (default 2 ms = one step per tick).
+    """
+
+    string_length: float = 0.40
+    n_segments: int = 15
+    string_mass: float = 2.0e-3
+    string_radius: float = 0.0015
+    string_damping: float = 1e-3
+    string_armature: float = 1e-4
+    ball_radius: float = 0.02
+    ball_mass: float = 0.020
+    cup_inner_radius: float = 0.042
+    cup_depth: float = 0.09
+    cup_wall: float = 0.003
+    cup_mass: float = 0.06
+    cup_offset: float = 0.06
+    physics_dt: float = 0.002
+
+    def __post_init__(self) -> None:
+        positive = ("string_length", "string_mass", "string_radius", "ball_radius", "ball_mass",
+                    "cup_inner_radius", "cup_depth", "cup_wall", "cup_mass", "cup_offset",
+                    "physics_dt")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"BallCupConfig.{name} must be a positive number, got {value!r}")
+        if self.n_segments < 2:
+            raise ValueError(f"BallCupConfig.n_segments must be >= 2, got {self.n_segments!r}")
+        if self.string_damping < 0 or self.string_armature < 0:
+            raise ValueError("BallCupConfig string damping and armature must be >= 0")
+        if self.ball_radius >= self.cup_inner_radius:
+            raise ValueError(f"the ball (radius {self.ball_radius}) does not fit the cup "
+                             f"(inner radius {self.cup_inner_radius})")
+
+    @property
+    def segment_length(self) -> float:
+        """Length of one string segment [m]."""
+        return self.string_length / self.n_segments
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> "BallCupConfig":
+        return cls(**values)
+
+    def with_(self, **changes: Any) -> "BallCupConfig":
+        """A copy with some fields changed (e.g. a destabilised variant for tests)."""
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class CupFrame:
+    """The cup's fixed pose relative to the tool plate (DH frame 7).
+
+    The cup frame has its origin at the centre of the cup's inner floor and
+    its z axis along the cup axis, pointing out of the opening. It is the same
+    on every backend, so the reward can place the cup from joint angles alone
+    (forward kinematics of the tool plate, then this fixed transform).
+
+    Attributes
+    ----------
+    rotation : ndarray, shape (3, 3)
+        ``R_tc``: cup axes expressed in the tool frame.
+    position : ndarray, shape (3,)
+        ``p_tc``: cup-frame origin (inner floor centre) in the tool frame [m].
+    depth : float
+        Inner floor to rim plane along the cup axis [m].
+    inner_radius : float
+        [m].
+    """
+
+    rotation: np.ndarray
+    position: np.ndarray
+    depth: float
+    inner_radius: float
+
+    @property
+    def axis(self) -> np.ndarray:
+        """Cup axis in the tool frame, shape (3,)."""
+        return self.rotation[:, 2]
+
+    @property
+    def rim(self) -> np.ndarray:
+        """Rim centre in the tool frame [m], shape (3,)."""
+        return self.position + self.depth * self.axis
+
+    @property
+    def bottom(self) -> np.ndarray:
+        """Inner floor centre in the tool frame [m], shape (3,)."""
+        return self.position.copy()
+
+
+def tool_rotation_at_start() -> np.ndarray:
+    """World rotation of the tool plate (DH frame 7) at :data:`wamctl.robot.START`, (3, 3)."""
+    from wamctl.dynamics import ArmDynamics
+
+    _, rotation = ArmDynamics().tool_pose(robot.START)
+    return rotation
+
+
+def cup_frame(config: BallCupConfig, start_tool_rotation: np.ndarray | None = None) -> CupFrame:
+    """Where the cup sits on the tool plate.
+
+    The cup axis is chosen vertical (world +z) at the start pose, with the cup's
+    x axis the horizontal direction of the tool's z axis there (away from the
+    wrist). Its axis passes ``cup_offset`` from the plate centre along the tool
+    z axis, and the plate centre is at half the cup's inner depth.
+
+    Parameters
+    ----------
+    config : BallCupConfig
+    start_tool_rotation : ndarray, shape (3, 3), optional
+        World rotation of the tool frame at the start pose (computed with
+        Pinocchio when not given).
+    """
+    r_wt = tool_rotation_at_start() if start_tool_rotation is None else np.asarray(start_tool_rotation)
+    up = np.array([0.0, 0.0, 1.0])
+    forward = r_wt[:, 2] - up * (r_wt[:, 2] @ up)
+    forward /= np.linalg.norm(forward)
+    r_wc = np.column_stack([forward, np.cross(up, forward), up])
+    r_tc = r_wt.T @ r_wc
+    tool_z = np.array([0.0, 0.0, 1.0])
+    position = config.cup_offset * tool_z - 0.5 * config.cup_depth * r_tc[:, 2]
+    return CupFrame(rotation=r_tc, position=position, depth=config.cup_depth,
+                    inner_radius=config.cup_inner_radius)
+
+
+def _quat(rotation: np.ndarray) -> np.ndarray:
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, np.ascontiguousarray(rotation).ravel())
+    return quat
+
+
+def _add_environment(spec: mujoco.MjSpec) -> None:
+    """Floor, pedestal and lights, as in the simulator's default scene."""
+    spec.visual.headlight.ambient = [0.3, 0.3, 0.3]
+    spec.visual.headlight.diffuse = [0.5, 0.5, 0.5]
+    spec.visual.global_.offwidth = 1280
+    spec.visual.global_.offheight = 720
+    spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER,
+                     rgb1=[0.25, 0.27, 0.30], rgb2=[0.32, 0.34, 0.37], width=512, height=512)
+    material = spec.add_material(name="grid", reflectance=0.1)
+    material.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "grid"
+    material.texrepeat = [8, 8]
+    world = spec.worldbody
+    world.add_light(name="key", pos=[1.5, -1.5, 3.0], dir=[-0.5, 0.5, -1.0],
+                    diffuse=[0.7, 0.7, 0.7])
+    world.add_geom(name="stand", type=mujoco.mjtGeom.mjGEOM_BOX, pos=[0, 0, -0.4],
+                   size=[0.15, 0.15, 0.4], rgba=[0.35, 0.35, 0.38, 1],
+                   contype=_COLLIDE_ACTIVE[0], conaffinity=_COLLIDE_ACTIVE[1])
+    world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, -0.8],
+                   size=[3, 3, 0.05], material="grid",
+                   contype=_COLLIDE_ACTIVE[0], conaffinity=_COLLIDE_ACTIVE[1])
+    world.add_camera(name="side", pos=[0.75, -1.9, 0.75], xyaxes=[1, 0, 0, 0, 0.3, 1])
+
+
+def _add_cup(wrist: mujoco.MjsBody, config: BallCupConfig, frame: CupFrame,
+             tool_in_wrist: np.ndarray) -> mujoco.MjsBody:
+    """The cup body (origin at the inner floor centre, z along the axis)."""
+    cup = wrist.add_body(name=CUP_BODY, pos=tool_in_wrist + frame.position,
+                         quat=_quat(frame.rotation))
+    r_in, wall, depth = config.cup_inner_radius, config.cup_wall, config.cup_depth
+    colour = [0.85, 0.25, 0.2, 1.0]
+    # Masses: base + wall carry the cup mass; the mount is light.
+    wall_mass = 0.6 * config.cup_mass / CUP_WALL_PIECES
+    half_width = (r_in + wall) * math.tan(math.pi / CUP_WALL_PIECES) + 0.5 * wall
+    for k in range(CUP_WALL_PIECES):
+        phi = 2.0 * math.pi * k / CUP_WALL_PIECES
+        radial = np.array([math.cos(phi), math.sin(phi), 0.0])
+        cup.add_geom(name=f"cup_wall{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                     pos=(r_in + 0.5 * wall) * radial + [0, 0, 0.5 * depth],
+                     quat=[math.cos(phi / 2), 0, 0, math.sin(phi / 2)],
+                     size=[0.5 * wall, half_width, 0.5 * depth], mass=wall_mass, rgba=colour,
+                     contype=_COLLIDE_PASSIVE[0], conaffinity=_COLLIDE_PASSIVE[1])
+    cup.add_geom(name="cup_base", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=[0, 0, -0.5 * wall],
+                 size=[r_in + wall, 0.5 * wall, 0], mass=0.3 * config.cup_mass, rgba=colour,
+                 contype=_COLLIDE_PASSIVE[0], conaffinity=_COLLIDE_PASSIVE[1])
+    # The mount: from the tool plate's centre to the cup's outer wall.
+    plate = frame.rotation.T @ (-frame.position)  # plate centre in cup coordinates
+    wall_point = plate.copy()
+    wall_point[:2] *= (r_in + wall) / max(np.linalg.norm(plate[:2]), 1e-9)
+    cup.add_geom(name="cup_mount", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                 fromto=np.concatenate([plate, wall_point]), size=[0.012, 0, 0],
+                 mass=0.1 * config.cup_mass, rgba=[0.3, 0.3, 0.32, 1],
+                 contype=_COLLIDE_PASSIVE[0], conaffinity=_COLLIDE_PASSIVE[1])
+    cup.add_site(name=BOTTOM_SITE, pos=[0, 0, 0], size=[0.005, 0, 0])
+    cup.add_site(name=RIM_SITE, pos=[0, 0, depth], size=[0.005, 0, 0], rgba=[0, 1, 0, 0.5])
+    return cup
+
+
+def _add_string_and_ball(cup: mujoco.MjsBody, config: BallCupConfig) -> None:
+    """B0 welded under the base, B1..B(N-1) on hinge pairs, the ball past the end."""
+    seg = config.segment_length
+    seg_mass = config.string_mass / config.n_segments
+    parent = cup
+    pos = [0.0, 0.0, -config.cup_wall]  # the knot: under the cup base, on the axis
+    for i in range(config.n_segments):
+        body = parent.add_body(name=f"B{i}", pos=pos)
+        if i > 0:  # B0 is the knot, welded to the cup
+            for axis_name, axis in (("x", [1, 0, 0]), ("y", [0, 1, 0])):
+                body.add_joint(name=f"string{i}_{axis_name}", type=mujoco.mjtJoint.mjJNT_HINGE,
+                               axis=axis, damping=config.string_damping,
+                               armature=config.string_armature, limited=mujoco.mjtLimited.mjLIMITED_FALSE)
+        body.add_geom(name=f"G{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
+                      fromto=[0, 0, 0, 0, 0, -seg], size=[config.string_radius, 0, 0],
+                      mass=seg_mass, rgba=[0.9, 0.85, 0.7, 1],
+                      contype=_NO_COLLISION[0], conaffinity=_NO_COLLISION[1])
+        parent, pos = body, [0.0, 0.0, -seg]
+    ball = parent.add_body(name=BALL_BODY, pos=[0.0, 0.0, -seg - config.ball_radius])
+    ball.add_geom(name="ball_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                  size=[config.ball_radius, 0, 0], mass=config.ball_mass,
+                  rgba=[0.75, 0.55, 0.3, 1], condim=3,
+                  contype=_COLLIDE_ACTIVE[0], conaffinity=_COLLIDE_ACTIVE[1])
+
+
+def build_spec(config: BallCupConfig | None = None) -> mujoco.MjSpec:
+    """The Ball-in-a-Cup scene as an (uncompiled) :class:`mujoco.MjSpec`.
+
+    Parameters
+    ----------
+    config : BallCupConfig, optional
+        Physical parameters (defaults: :class:`BallCupConfig`).
+
+    Returns
+    -------
+    mujoco.MjSpec
+        Pass it to the sim backend (``scene=``) or call ``.compile()``. The arm
+        part is :data:`wamctl.model.WAM7_XML` unchanged; the string's rest
+        configuration (all hinges at zero) hangs straight down at the start pose.
+    """
+    config = config or BallCupConfig()
+    spec = mujoco.MjSpec.from_file(str(WAM7_XML))
+    spec.modelname = "wam7_ballcup"
+    spec.option.timestep = config.physics_dt
+    _add_environment(spec)
+    wrist = spec.body(WRIST_BODY)
+    tool = spec.site(TOOL_SITE)
+    if wrist is None or tool is None:  # pragma: no cover - guards a regenerated wam7.xml
+        raise RuntimeError(f"{WAM7_XML}: no body {WRIST_BODY!r} or site {TOOL_SITE!r}")
+    if not np.allclose(tool.quat, [1, 0, 0, 0]):  # pragma: no cover
+        raise RuntimeError("the tool site must be aligned with link7")
+    frame = cup_frame(config)
+    cup = _add_cup(wrist, config, frame, np.array(tool.pos, dtype=float))
+    _add_string_and_ball(cup, config)
+    return spec
+
+
+def build_model(config: BallCupConfig | None = None) -> mujoco.MjModel:
+    """:func:`build_spec` compiled."""
+    return build_spec(config).compile()
+
+
+def string_dofs(model: mujoco.MjModel) -> np.ndarray:
+    """Indices into ``qvel`` of the string's hinges (everything after the 7 arm joints)."""
+    return np.arange(robot.N_JOINTS, model.nv)
+
+
+__all__ = ["BALL_BODY", "BOTTOM_SITE", "CUP_BODY", "RIM_SITE", "BallCupConfig", "CupFrame",
+           "build_model", "build_spec", "cup_frame", "string_dofs", "tool_rotation_at_start"]
