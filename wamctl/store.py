@@ -1,0 +1,329 @@
+"""Run directories: every rollout on disk before the learner sees it.
+
+A learning run is a directory::
+
+    RUN/
+      config.json          what was run (task, learner, seed, hyper-parameters, policy)
+      rollouts/00001.npz   one record per rollout, 1-based, written once, never changed
+      rollouts/00002.npz
+      ...
+      summary.json         seed, returns, successes, first success (rewritten each rollout)
+      learner.npz          the learner's mean after the last update (for replay/inspection)
+      returns.png          return per rollout, written at the end
+
+Every file is written atomically (:func:`atomic_write_bytes`: a temporary file
+in the same directory, flushed and ``fsync``-ed, then ``os.replace``-d over the
+target and the directory ``fsync``-ed), so after a crash or ``kill -9`` each
+file is either its previous version or the new one, never a torn mix. A record
+is complete the moment its name appears.
+
+Records are ``.npz`` archives of plain arrays (no pickles) plus one entry
+``meta``: a JSON document (a 0-d unicode array) with the scalar facts. They
+are the run's ground truth: a resumed run rebuilds its learner by replaying
+them (see :mod:`wamctl.episodes`), so nothing else needs to survive a crash.
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import re
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import RunDirectoryError
+
+CONFIG_FILE = "config.json"
+SUMMARY_FILE = "summary.json"
+LEARNER_FILE = "learner.npz"
+ROLLOUT_DIR = "rollouts"
+#: Record file names: five digits, 1-based (``00001.npz``).
+RECORD_DIGITS = 5
+_RECORD_RE = re.compile(r"^(\d{%d})\.npz$" % RECORD_DIGITS)
+_META_KEY = "meta"
+#: Prefix of temporary files; leftovers of a crash are removed on open.
+_TMP_PREFIX = ".tmp-"
+
+
+# -- atomic files ---------------------------------------------------------------------
+def _fsync_dir(directory: Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
+    """Write ``data`` to ``path`` so that readers see the old or the new file, never half.
+
+    Temp file in the same directory → write → flush → ``fsync`` → ``os.replace``
+    → ``fsync`` of the directory (so the rename itself survives a power cut).
+    """
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=_TMP_PREFIX, suffix=path.suffix, dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_dir(path.parent)
+    return path
+
+
+def atomic_write_json(path: str | os.PathLike[str], document: Any) -> Path:
+    """:func:`atomic_write_bytes` of ``document`` as indented JSON (NaN not allowed)."""
+    text = json.dumps(document, indent=2, sort_keys=False, allow_nan=False, default=_json_default)
+    return atomic_write_bytes(path, (text + "\n").encode())
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON-serialisable: {type(value).__name__}")
+
+
+def npz_bytes(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None) -> bytes:
+    """An uncompressed ``.npz`` archive of ``arrays`` (+ JSON ``meta``) as bytes."""
+    if _META_KEY in arrays:
+        raise ValueError(f"array name {_META_KEY!r} is reserved for the metadata")
+    buffer = io.BytesIO()
+    payload = {name: np.asarray(value) for name, value in arrays.items()}
+    for name, value in payload.items():
+        if value.dtype == object:
+            raise ValueError(f"array {name!r} has dtype object; records hold plain arrays only")
+    payload[_META_KEY] = np.array(json.dumps(dict(meta or {}), allow_nan=False, default=_json_default))
+    np.savez(buffer, **payload)
+    return buffer.getvalue()
+
+
+def read_npz(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Arrays and metadata of an archive written by :func:`npz_bytes`.
+
+    Raises
+    ------
+    RunDirectoryError
+        The file is missing, truncated or not such an archive (the message names it).
+    """
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            arrays = {name: archive[name] for name in archive.files if name != _META_KEY}
+            meta = json.loads(str(archive[_META_KEY])) if _META_KEY in archive.files else {}
+    except FileNotFoundError:
+        raise RunDirectoryError(f"{path}: no such file") from None
+    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as err:
+        raise RunDirectoryError(f"{path}: damaged record ({type(err).__name__}: {err})") from None
+    return arrays, meta
+
+
+# -- records ----------------------------------------------------------------------------
+@dataclass
+class RolloutRecord:
+    """One rollout as stored.
+
+    Attributes
+    ----------
+    index : int
+        1-based rollout number.
+    arrays : dict of str to ndarray
+        ``params`` (n_params,), ``rewards`` (T,) and whatever the task logged
+        (``t``, ``q``, ``dq``, ``tau``, ``ball``, ...).
+    meta : dict
+        JSON facts: ``return``, ``success``, ``fault``, timing statistics, ...
+    """
+
+    index: int
+    arrays: dict[str, np.ndarray]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def params(self) -> np.ndarray:
+        return self.arrays["params"]
+
+    @property
+    def rewards(self) -> np.ndarray:
+        return self.arrays["rewards"]
+
+
+class RunStore:
+    """A run directory (see the module docstring). Use :meth:`create` or :meth:`open`.
+
+    Parameters
+    ----------
+    path : path-like
+        The run directory.
+    config : dict
+        The run's configuration (``config.json``).
+    """
+
+    def __init__(self, path: str | os.PathLike[str], config: dict[str, Any]) -> None:
+        self.path = Path(path)
+        self.config = config
+
+    # -- opening ------------------------------------------------------------------------
+    @classmethod
+    def create(cls, path: str | os.PathLike[str], config: Mapping[str, Any]) -> "RunStore":
+        """Start a new run directory and write ``config.json``.
+
+        Raises
+        ------
+        RunDirectoryError
+            ``path`` exists and is not an empty directory (a finished or
+            interrupted run is continued with :meth:`open`, never overwritten).
+        """
+        path = Path(path)
+        if path.exists() and (not path.is_dir() or any(path.iterdir())):
+            raise RunDirectoryError(f"{path}: already exists and is not empty; pass it to --resume "
+                                    f"to continue that run, or choose another --run-dir")
+        (path / ROLLOUT_DIR).mkdir(parents=True, exist_ok=True)
+        document = json.loads(json.dumps(dict(config), allow_nan=False, default=_json_default))
+        atomic_write_json(path / CONFIG_FILE, document)
+        _fsync_dir(path.parent)
+        return cls(path, document)
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str]) -> "RunStore":
+        """Open an existing run directory (for resume or replay).
+
+        Leftover temporary files of an interrupted write are removed.
+
+        Raises
+        ------
+        RunDirectoryError
+            No directory, no or damaged ``config.json``.
+        """
+        path = Path(path)
+        if not path.is_dir():
+            raise RunDirectoryError(f"{path}: not a run directory (does not exist)")
+        config_path = path / CONFIG_FILE
+        try:
+            config = json.loads(config_path.read_text())
+        except FileNotFoundError:
+            raise RunDirectoryError(f"{config_path}: missing; {path} is not a run directory") from None
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as err:
+            raise RunDirectoryError(f"{config_path}: damaged ({err})") from None
+        if not isinstance(config, dict):
+            raise RunDirectoryError(f"{config_path}: expected a JSON object, got {type(config).__name__}")
+        (path / ROLLOUT_DIR).mkdir(exist_ok=True)
+        for leftover in list(path.glob(_TMP_PREFIX + "*")) + list((path / ROLLOUT_DIR).glob(_TMP_PREFIX + "*")):
+            leftover.unlink(missing_ok=True)
+        return cls(path, config)
+
+    # -- rollouts -------------------------------------------------------------------------
+    def record_path(self, index: int) -> Path:
+        """``rollouts/NNNNN.npz`` of 1-based rollout ``index``."""
+        if index < 1:
+            raise ValueError(f"rollout numbers start at 1, got {index}")
+        return self.path / ROLLOUT_DIR / f"{index:0{RECORD_DIGITS}d}.npz"
+
+    def record_indices(self) -> list[int]:
+        """The stored rollout numbers, checked to be exactly 1..n.
+
+        Raises
+        ------
+        RunDirectoryError
+            A gap (e.g. 00003 missing while 00004 exists) or a stray file name.
+        """
+        directory = self.path / ROLLOUT_DIR
+        indices = []
+        for entry in directory.iterdir() if directory.is_dir() else ():
+            match = _RECORD_RE.match(entry.name)
+            if match is None:
+                raise RunDirectoryError(f"{entry}: unexpected file in {directory} (records are "
+                                        f"named like 00001.npz)")
+            indices.append(int(match.group(1)))
+        indices.sort()
+        for expected, found in enumerate(indices, start=1):
+            if found != expected:
+                raise RunDirectoryError(f"{self.record_path(expected)}: missing, but later records "
+                                        f"exist (first later one: {self.record_path(found).name})")
+        return indices
+
+    def __len__(self) -> int:
+        return len(self.record_indices())
+
+    def write_rollout(self, index: int, arrays: Mapping[str, np.ndarray],
+                      meta: Mapping[str, Any]) -> Path:
+        """Store rollout ``index`` atomically. Records are written once.
+
+        ``arrays`` must contain ``params`` and ``rewards``.
+
+        Raises
+        ------
+        RunDirectoryError
+            The record exists already, or ``index`` is not the next number.
+        """
+        missing = {"params", "rewards"} - set(arrays)
+        if missing:
+            raise ValueError(f"a rollout record needs arrays {sorted(missing)}")
+        path = self.record_path(index)
+        if path.exists():
+            raise RunDirectoryError(f"{path}: exists; records are never overwritten")
+        if index > 1 and not self.record_path(index - 1).exists():
+            raise RunDirectoryError(f"{path}: rollout {index - 1} is not stored yet")
+        return atomic_write_bytes(path, npz_bytes(arrays, {"index": index, **dict(meta)}))
+
+    def read_rollout(self, index: int) -> RolloutRecord:
+        """Load rollout ``index``; a damaged file raises :class:`RunDirectoryError` naming it."""
+        path = self.record_path(index)
+        arrays, meta = read_npz(path)
+        missing = {"params", "rewards"} - set(arrays)
+        if missing:
+            raise RunDirectoryError(f"{path}: damaged record (no {', '.join(sorted(missing))})")
+        return RolloutRecord(index, arrays, meta)
+
+    def rollouts(self) -> list[RolloutRecord]:
+        """All records, in order (each fully read and checked)."""
+        return [self.read_rollout(i) for i in self.record_indices()]
+
+    # -- derived files --------------------------------------------------------------------
+    def write_summary(self, summary: Mapping[str, Any]) -> Path:
+        return atomic_write_json(self.path / SUMMARY_FILE, dict(summary))
+
+    def read_summary(self) -> dict[str, Any]:
+        path = self.path / SUMMARY_FILE
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            return {}
+        except (OSError, json.JSONDecodeError) as err:
+            raise RunDirectoryError(f"{path}: damaged ({err})") from None
+
+    def write_learner(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
+        """The learner's state after the last update (``learner.npz``)."""
+        return atomic_write_bytes(self.path / LEARNER_FILE, npz_bytes(arrays, meta))
+
+    def read_learner(self) -> tuple[dict[str, np.ndarray], dict[str, Any]] | None:
+        path = self.path / LEARNER_FILE
+        if not path.exists():
+            return None
+        return read_npz(path)
+
+    def file(self, name: str) -> Path:
+        """Path of a file in the run directory (e.g. the plot)."""
+        return self.path / name
+
+
+__all__ = ["CONFIG_FILE", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
+           "atomic_write_bytes", "atomic_write_json", "npz_bytes", "read_npz"]
