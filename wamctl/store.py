@@ -1,4 +1,4 @@
-"""Run directories: every rollout on disk before the learner sees it.
+"""Run directories (every rollout on disk before the learner sees it) and demonstration files.
 
 A learning run is a directory::
 
@@ -325,5 +325,77 @@ class RunStore:
         return self.path / name
 
 
-__all__ = ["CONFIG_FILE", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
+# -- demonstrations ---------------------------------------------------------------------
+#: Format tag of a demonstration file.
+DEMONSTRATION_FORMAT = "wamctl.demonstration/1"
+
+
+@dataclass
+class Demonstration:
+    """A recorded teach-in and the primitive fitted to it (one ``.npz`` file).
+
+    File format (``numpy.savez``, no pickles)::
+
+        times   float64 (N,)     sample times [s], from 0, at the control rate
+        q       float64 (N, 7)   joint positions [rad]
+        dq      float64 (N, 7)   joint velocities [rad/s]
+        ball    float64 (N, 3)   ball position [m] (NaN where none was measured)
+        meta    JSON string:     {"format": "wamctl.demonstration/1",
+                                  "dmp": <wamctl.dmp.DMP.to_dict()>,  # the fitted primitive
+                                  "cut": [first, last],  # sample indices of the movement
+                                  "backend": ..., "period_s": ..., "source": ..., ...}
+
+    Attributes
+    ----------
+    times, q, dq, ball : ndarray
+        As above.
+    dmp : dict
+        The fitted DMP's description (``DMP.from_dict`` restores it).
+    meta : dict
+        Everything else (provenance).
+    """
+
+    times: np.ndarray
+    q: np.ndarray
+    dq: np.ndarray
+    ball: np.ndarray
+    dmp: dict[str, Any]
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the file atomically."""
+        meta = {"format": DEMONSTRATION_FORMAT, **self.meta, "dmp": self.dmp}
+        arrays = {"times": self.times, "q": self.q, "dq": self.dq, "ball": self.ball}
+        return atomic_write_bytes(path, npz_bytes(arrays, meta))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> "Demonstration":
+        """Read a demonstration file.
+
+        Raises
+        ------
+        ConfigError
+            The file is missing, damaged, of another format or lacks a field
+            (the message names the file and the field).
+        """
+        from .errors import ConfigError
+
+        try:
+            arrays, meta = read_npz(path)
+        except RunDirectoryError as err:
+            raise ConfigError(f"cannot read the demonstration ({err})", source=str(path)) from None
+        if meta.get("format") != DEMONSTRATION_FORMAT:
+            raise ConfigError(f"not a demonstration file (expected format {DEMONSTRATION_FORMAT!r})",
+                              source=str(path), field="format", value=meta.get("format"))
+        for name in ("times", "q", "dq", "ball"):
+            if name not in arrays:
+                raise ConfigError("missing array", source=str(path), field=name)
+        if not isinstance(meta.get("dmp"), dict):
+            raise ConfigError("missing the fitted DMP", source=str(path), field="dmp")
+        dmp = meta.pop("dmp")
+        meta.pop("format")
+        return cls(arrays["times"], arrays["q"], arrays["dq"], arrays["ball"], dmp, meta)
+
+
+__all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "Demonstration", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
            "atomic_write_bytes", "atomic_write_json", "npz_bytes", "read_npz"]

@@ -1,0 +1,253 @@
+"""One Ball-in-a-Cup rollout on any backend: start pose, DMP through the loop, reward.
+
+Per rollout (:meth:`BallCupEpisode.run_episode`):
+
+1. **Start pose, ball at rest.** On a lockstep simulator with ``reset``: reset
+   the whole simulation to the DMP's start ``y0`` (the string hangs straight and
+   still). Otherwise (the real arm, a wall-clock simulator): a jerk-limited
+   Ruckig move to ``y0``, then hold there until the ball has been still for
+   :attr:`EpisodeSettings.ball_still_time` (or :attr:`EpisodeSettings.settle_timeout`).
+2. **The movement.** The DMP stepper is the reference of
+   :class:`~wamctl.controllers.JointTracking` (SL gains, inverse-dynamics
+   feed-forward from the *arm-only* Pinocchio model: the controller knows the
+   arm, not the string, dependencies.md pitfall 11), under the loop's safety
+   limits; then the DMP's goal is held for :attr:`EpisodeSettings.hold` so the
+   ball can fly on into (or past) the cup.
+3. **The reward** from the logged paths: the ball from ``backend.ball_position()``
+   (the only thing read from the backend besides the joints, so a tracker on
+   the real arm works the same), the cup from forward kinematics of the
+   logged joint angles (:class:`~tasks.ballcup.kinematics.CupKinematics`).
+
+A rollout that stops early (a safety fault, an unstable simulation, a lost
+backend) is **failed**: all its rewards are zero, it is never a success, and its
+fault is in the result's ``info``; it is never used as data.
+
+Reward for the learner
+----------------------
+The policy has T = ``dmp.n_steps`` steps, the episode K = T + hold ticks. The
+learner gets the T per-step rewards with everything earned during the hold
+booked on the last step T − 1: a ball caught after the movement ended was
+caused by all of it (its reward-to-go is the return at every step).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from wamctl import robot
+from wamctl.backend import Backend, JointState
+from wamctl.controllers import JointTracking
+from wamctl.dmp import DMP
+from wamctl.dynamics import ArmDynamics
+from wamctl.episodes import EpisodeResult
+from wamctl.errors import BackendError
+from wamctl.loop import ControlLoop, EpisodeLog
+from wamctl.safety import SafetyLimits
+
+from .kinematics import CupKinematics
+from .reward import ALPHA, ball_in_cup, rewards, rim_crossing
+from .scene import BallCupConfig
+
+#: Logged trajectories are stored in single precision (µrad resolution is plenty).
+LOG_DTYPE = np.float32
+
+
+@dataclass(frozen=True)
+class EpisodeSettings:
+    """How a rollout is run.
+
+    Attributes
+    ----------
+    hold : float
+        Time the DMP's goal is held after the movement [s] (the ball flies on).
+    kp, kd : tuple of 7 floats or None
+        Tracking gains [N m/rad], [N m s/rad] (None: SL's ``KP_SL``/``KD_SL``).
+    ball_still_speed : float
+        Hardware start: the ball counts as still below this speed [m/s].
+    ball_still_time : float
+        Hardware start: ... for this long [s].
+    settle_timeout : float
+        Hardware start: give up waiting for a still ball after this long [s].
+    alpha : float
+        Reward scaling α [1/m²] (Kober & Peters: 100).
+    """
+
+    hold: float = 1.0
+    kp: tuple[float, ...] | None = None
+    kd: tuple[float, ...] | None = None
+    ball_still_speed: float = 0.02
+    ball_still_time: float = 0.5
+    settle_timeout: float = 15.0
+    alpha: float = ALPHA
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.hold) and self.hold >= 0):
+            raise ValueError(f"EpisodeSettings.hold must be >= 0 s, got {self.hold!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class BallCupEpisode:
+    """Runs Ball-in-a-Cup rollouts of a DMP on an opened backend.
+
+    Parameters
+    ----------
+    backend : Backend
+        Opened; must report the ball (``ball_position()`` not None).
+    dmp : DMP
+        The imitated primitive (7 joints, ``dt`` = the backend's period).
+    config : BallCupConfig, optional
+        The cup geometry (must match the scene the backend simulates, or the
+        real cup on the arm).
+    settings : EpisodeSettings, optional
+    dynamics : ArmDynamics, optional
+        Arm-only model for the feed-forward and the cup kinematics.
+    limits : SafetyLimits, optional
+        The loop's safety limits (default from :mod:`wamctl.robot`).
+    """
+
+    def __init__(self, backend: Backend, dmp: DMP, config: BallCupConfig | None = None,
+                 settings: EpisodeSettings | None = None, dynamics: ArmDynamics | None = None,
+                 limits: SafetyLimits | None = None) -> None:
+        if dmp.n_dims != robot.N_JOINTS:
+            raise ValueError(f"the Ball-in-a-Cup DMP needs {robot.N_JOINTS} dimensions, got {dmp.n_dims}")
+        if not math.isclose(dmp.dt, backend.period, rel_tol=1e-9):
+            raise ValueError(f"DMP step {dmp.dt} s differs from the control period {backend.period} s")
+        self.backend = backend
+        self.dmp = dmp
+        self.config = config or BallCupConfig()
+        self.settings = settings or EpisodeSettings()
+        self.dynamics = dynamics or ArmDynamics()
+        self.cup = CupKinematics(self.config, self.dynamics)
+        self.limits = limits
+        self.loop = ControlLoop(backend, self.dynamics, limits)
+        self.hold_ticks = int(round(self.settings.hold / backend.period))
+        self.n_ticks = dmp.n_steps + self.hold_ticks
+        self._gains = {k: np.asarray(v, dtype=float) for k, v in
+                       (("kp", self.settings.kp), ("kd", self.settings.kd)) if v is not None}
+        self._ball = np.full((self.n_ticks + 1, 3), np.nan)
+
+    # -- start ------------------------------------------------------------------------------
+    def go_to_start(self) -> dict[str, Any]:
+        """Bring the arm to ``dmp.y0`` with the ball hanging still; returns what was done."""
+        backend = self.backend
+        backend.open()
+        reset = getattr(backend, "reset", None)
+        if backend.lockstep and callable(reset):
+            # A fresh start: the arm is limp for no time while the simulation is
+            # reset, and a new loop is made, so nothing of the previous rollout (the
+            # last command the torque-rate check compares with) carries over.
+            backend.deactivate()
+            reset(self.dmp.y0)
+            self.loop = ControlLoop(backend, self.dynamics, self.limits)
+            return {"start": "reset"}
+        from wamctl.moves import move_to
+
+        moved = move_to(backend, self.dmp.y0, loop=self.loop)
+        moved.loop.raise_for_fault()
+        waited = self._wait_for_still_ball()
+        return {"start": "move", "move_s": round(moved.move.duration, 3), "settle_s": round(waited, 3)}
+
+    def _wait_for_still_ball(self) -> float:
+        """Hold y0 until the ball is still; returns the time waited [s]."""
+        from wamctl.controllers import TrajectoryReference
+
+        period, s = self.backend.period, self.settings
+        hold = JointTracking(self.dynamics, TrajectoryReference(self.dmp.y0[None, :]), **self._gains)
+        needed = max(1, int(round(s.ball_still_time / period)))
+        limit = int(math.ceil(s.settle_timeout / period))
+        state = {"last": None, "still": 0, "ticks": 0}
+
+        def watch(tick: int, _: JointState) -> None:
+            position = self.backend.ball_position()
+            state["ticks"] = tick + 1
+            if position is None or not np.all(np.isfinite(position)):
+                state["still"] = 0
+            elif state["last"] is not None:
+                speed = np.linalg.norm(position - state["last"]) / period
+                state["still"] = state["still"] + 1 if speed < s.ball_still_speed else 0
+            state["last"] = None if position is None else np.array(position, dtype=float)
+
+        # run in chunks so the wait can end as soon as the ball is still
+        chunk = needed
+        waited = 0
+        while waited < limit:
+            self.loop.run(hold, chunk, on_tick=watch).raise_for_fault()
+            waited += chunk
+            if state["still"] >= needed:
+                return waited * period
+        raise BackendError(f"the ball did not come to rest within {s.settle_timeout} s at the start "
+                           f"pose (still below {s.ball_still_speed} m/s for {s.ball_still_time} s); "
+                           f"steady it by hand or check the ball tracker")
+
+    # -- one rollout -------------------------------------------------------------------------
+    def run_episode(self, params: np.ndarray, *, noise: np.ndarray | None = None,
+                    eps_t: np.ndarray | None = None) -> EpisodeResult:
+        """Execute DMP weights ``params``, shape (7 · n_basis,), once; see the module docstring.
+
+        ``noise`` (T, 7) and ``eps_t`` (T, n_params) are per-step exploration of
+        learners that use it (see :meth:`wamctl.dmp.DMP.rollout`).
+        """
+        backend = self.backend
+        start_info = self.go_to_start()
+        if backend.ball_position() is None:
+            raise BackendError(f"backend {backend.name!r} reports no ball position; Ball-in-a-Cup "
+                               f"needs one (sim: a scene with a body 'ball'; can: --ball-udp)")
+        reference = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
+        controller = JointTracking(self.dynamics, reference, **self._gains)
+        log = EpisodeLog.allocate(self.n_ticks)
+        ball = self._ball
+        ball[:] = np.nan
+        lockstep = backend.lockstep
+        # A lockstep write() advances the state to tick k+1 before on_tick(k) runs,
+        # so the ball read there belongs to row k+1; on a free-running backend it is
+        # the latest tracker sample, i.e. row k.
+        ball[0] = backend.ball_position()
+
+        def record_ball(tick: int, _: JointState) -> None:
+            ball[tick + 1 if lockstep else tick] = backend.ball_position()
+
+        result = self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log)
+        n = log.n
+        q = log.q[:n]
+        ball_path = ball[:n].copy()
+        cup = self.cup.path(q)
+        info: dict[str, Any] = {"ticks": n, "stats": result.stats.as_dict(), **start_info}
+        failed = result.fault is not None
+        if failed:
+            info["fault"] = result.fault.as_dict()
+            info["fault_record"] = result.record.to_dict()
+            per_tick = np.zeros(self.n_ticks)
+            success = False
+            crossing = None
+        else:
+            per_tick = rewards(ball_path, cup.rim, self.settings.alpha)
+            crossing = rim_crossing(ball_path, cup.rim)
+            success = ball_in_cup(ball_path[-1], cup.bottom[-1], cup.axis[-1],
+                                  self.config.cup_depth, self.config.cup_inner_radius)
+        if crossing is not None:
+            info.update(crossing_tick=crossing.tick, miss_m=round(crossing.miss_distance, 5))
+        info["ball_above_rim_max_m"] = (round(float(np.nanmax(ball_path[:, 2] - cup.rim[:, 2])), 4)
+                                        if n and np.isfinite(ball_path[:, 2]).any() else None)
+        rewards_full = np.zeros(self.n_ticks)
+        rewards_full[: per_tick.size] = per_tick[: self.n_ticks]
+        learner = self.learner_rewards(rewards_full)
+        arrays = {"t": log.t[:n].copy(), "q": q.astype(LOG_DTYPE), "dq": log.dq[:n].astype(LOG_DTYPE),
+                  "tau": log.tau[:n].astype(LOG_DTYPE), "ball": ball_path.astype(LOG_DTYPE),
+                  "rim": cup.rim.astype(LOG_DTYPE)}
+        return EpisodeResult(rewards=rewards_full, learner_rewards=learner, success=bool(success),
+                             arrays=arrays, info=info, failed=failed)
+
+    def learner_rewards(self, per_tick: np.ndarray) -> np.ndarray:
+        """(K,) episode rewards → (T,) policy-step rewards, the hold booked on step T − 1."""
+        T = self.dmp.n_steps
+        out = np.array(per_tick[:T], dtype=float)
+        out[-1] += float(np.sum(per_tick[T:]))
+        return out
+
+
+__all__ = ["BallCupEpisode", "EpisodeSettings"]

@@ -1,0 +1,205 @@
+"""``wamctl teach``: kinesthetic teach-in, then imitation with DMPs.
+
+The arm runs gravity compensation through the control loop (safety limits
+on) while a person moves it; the joint positions are recorded at the loop
+rate, the movement is cut at zero velocity and one DMP per joint (31 basis
+functions, Kober & Peters 2008) is fitted by locally weighted regression.
+Demonstration and primitive go to one ``.npz`` file
+(:class:`wamctl.store.Demonstration` documents the format), which
+``wamctl learn ballcup --demo FILE`` starts from.
+
+On ``--backend can`` the arm first moves to the start pose, then you have
+``--seconds`` to demonstrate. On ``--backend sim`` nobody can hold the arm, so
+a virtual hand (:mod:`tasks.ballcup.teach`) pulls the cup of the Ball-in-a-Cup
+scene along a scripted, human-like swing-up-and-catch while the arm is
+compliant, and the recorded joints are the demonstration.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import robot
+from ..backend import Backend, JointState, create_backend
+from ..errors import ConfigError
+from ..store import Demonstration
+from .common import add_backend_arguments, backend_options, positive_float, positive_int
+
+#: Teach-in length on the real arm when --seconds is not given [s].
+DEFAULT_SECONDS_CAN = 10.0
+#: Basis functions per joint (Kober & Peters: 31, found by cross-validation).
+DEFAULT_N_BASIS = 31
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "teach", help="record a kinesthetic demonstration and fit DMPs to it",
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_backend_arguments(parser)
+    parser.add_argument("--seconds", type=positive_float, default=None,
+                        help=f"recording length [s] (default: sim the hand script's length, "
+                             f"can {DEFAULT_SECONDS_CAN:g})")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="demonstration file to write (default teach-<date>-<time>.npz)")
+    parser.add_argument("--n-basis", type=positive_int, default=DEFAULT_N_BASIS,
+                        help=f"basis functions per joint (default {DEFAULT_N_BASIS})")
+    parser.add_argument("--script", type=Path, default=None,
+                        help="sim only: a JSON hand script (tasks.ballcup.teach.HandScript.to_dict "
+                             "format) instead of the built-in Ball-in-a-Cup swing")
+    parser.add_argument("--no-move", action="store_true",
+                        help="can only: start recording where the arm is (no move to the start pose)")
+    parser.set_defaults(func=run)
+
+
+def record(backend: Backend, seconds: float, *, on_tick: Callable[[int, JointState], None] | None = None,
+           loop: Any = None) -> dict[str, np.ndarray]:
+    """Run gravity compensation for ``seconds`` and record the arm (and the ball).
+
+    Parameters
+    ----------
+    backend : Backend
+        Opened.
+    seconds : float
+        Recording length [s].
+    on_tick : callable, optional
+        Extra per-tick callback (the simulated person).
+    loop : wamctl.loop.ControlLoop, optional
+
+    Returns
+    -------
+    dict
+        ``times`` (N,) from 0 [s], ``q``/``dq`` (N, 7), ``ball`` (N, 3) (NaN if none).
+
+    Raises
+    ------
+    wamctl.errors.SafetyFault
+        The arm hit a safety limit during the teach-in (nothing is returned).
+    """
+    from ..controllers import GravityCompensation
+    from ..loop import ControlLoop, EpisodeLog
+
+    loop = loop or ControlLoop(backend)
+    n = max(3, int(round(seconds / backend.period)))
+    log = EpisodeLog.allocate(n)
+    ball = np.full((n + 1, 3), np.nan)
+    lockstep = backend.lockstep
+    first = backend.ball_position()
+    if first is not None:
+        ball[0] = first
+
+    def tick(k: int, state: JointState) -> None:
+        if on_tick is not None:
+            on_tick(k, state)
+        position = backend.ball_position()
+        if position is not None:
+            ball[k + 1 if lockstep else k] = position
+
+    result = loop.run(GravityCompensation(loop.dynamics), n, on_tick=tick, log=log)
+    result.raise_for_fault()
+    return {"times": log.t[: log.n] - log.t[0], "q": log.q[: log.n].copy(),
+            "dq": log.dq[: log.n].copy(), "ball": ball[: log.n].copy()}
+
+
+def fit(recording: dict[str, np.ndarray], period: float, n_basis: int = DEFAULT_N_BASIS,
+        meta: dict[str, Any] | None = None) -> Demonstration:
+    """Cut the recording at zero velocity and fit one DMP per joint."""
+    from ..dmp import DMP
+
+    try:
+        dmp = DMP.imitate(recording["times"], recording["q"], n_basis=n_basis, dt=period)
+        first, last = DMP.find_movement(recording["q"], period)
+    except ValueError as err:
+        raise ConfigError(f"cannot fit a DMP to the demonstration: {err}", source="teach-in") from None
+    meta = dict(meta or {})
+    meta.update(cut=[int(first), int(last)], duration_s=dmp.duration, n_basis=n_basis,
+                period_s=period, created=_dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"))
+    return Demonstration(recording["times"], recording["q"], recording["dq"], recording["ball"],
+                         dmp.to_dict(), meta)
+
+
+def teach_in_simulation(script: Any = None, *, period: float = 0.002, seconds: float | None = None,
+                        n_basis: int = DEFAULT_N_BASIS, config: Any = None) -> Demonstration:
+    """The simulated teach-in: the virtual hand moves the compliant arm in the Ball-in-a-Cup scene."""
+    from tasks.ballcup.scene import BallCupConfig, build_spec
+    from tasks.ballcup.teach import BALLCUP_SCRIPT, VirtualHand
+
+    script = script or BALLCUP_SCRIPT
+    config = config or BallCupConfig()
+    backend = create_backend("sim", period=period, realtime=False, scene=build_spec(config))
+    with backend:
+        backend.reset(robot.START)
+        hand = VirtualHand(backend, script)
+        recording = record(backend, seconds or script.duration, on_tick=hand)
+    return fit(recording, period, n_basis, {"backend": "sim", "source": "virtual hand",
+                                             "script": script.to_dict(), "scene": config.to_dict()})
+
+
+def _load_script(path: Path) -> Any:
+    from tasks.ballcup.teach import HandScript
+
+    try:
+        return HandScript.from_dict(json.loads(path.read_text()))
+    except FileNotFoundError:
+        raise ConfigError("no such file", source=str(path), field="--script") from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as err:
+        raise ConfigError(f"not a hand script ({err})", source=str(path), field="--script") from None
+
+
+def run(args: argparse.Namespace) -> int:
+    out = args.out or Path(f"teach-{_dt.datetime.now():%Y%m%d-%H%M%S}.npz")
+    if out.suffix != ".npz":
+        raise ConfigError("the demonstration file must end in .npz", field="--out", value=str(out))
+    if args.backend == "sim":
+        if args.realtime:
+            raise ConfigError("the simulated teach-in runs in lockstep (the virtual hand is scripted)",
+                              field="--realtime", value=True)
+        script = _load_script(args.script) if args.script else None
+        print("teach: simulated teach-in (virtual hand on the cup, arm in gravity compensation)",
+              file=sys.stderr)
+        demo = teach_in_simulation(script, period=args.period, seconds=args.seconds, n_basis=args.n_basis)
+    else:
+        if args.script:
+            raise ConfigError("a hand script only drives the simulated teach-in", field="--script",
+                              value=str(args.script))
+        demo = _teach_on_robot(args)
+    demo.save(out)
+    dmp = demo.dmp
+    print(json.dumps({"out": str(out), "samples": int(demo.times.size), "duration_s": round(dmp["duration"], 4),
+                      "cut": demo.meta["cut"], "n_basis": dmp["n_basis"], "n_params": dmp["n_dims"] * dmp["n_basis"]}))
+    return 0
+
+
+def _teach_on_robot(args: argparse.Namespace) -> Demonstration:
+    from ..loop import ControlLoop
+    from ..moves import move_to
+
+    seconds = args.seconds or DEFAULT_SECONDS_CAN
+    backend = create_backend(args.backend, **backend_options(args))
+    with backend:
+        loop = ControlLoop(backend)
+        if not args.no_move:
+            print("teach: moving to the start pose ...", file=sys.stderr)
+            move_to(backend, robot.START, loop=loop).loop.raise_for_fault()
+        print(f"teach: gravity compensation ON - move the arm now ({seconds:g} s)", file=sys.stderr)
+        recording = record(backend, seconds, loop=loop, on_tick=_countdown(backend.period, seconds))
+        print("teach: recording done", file=sys.stderr)
+    return fit(recording, args.period, args.n_basis, {"backend": args.backend, "source": "kinesthetic"})
+
+
+def _countdown(period: float, seconds: float) -> Callable[[int, JointState], None]:
+    every = max(1, int(round(1.0 / period)))
+    total = int(math.ceil(seconds))
+
+    def tick(k: int, _: JointState) -> None:
+        if k % every == 0:
+            print(f"\rteach: {total - k // every:3d} s left", end="", file=sys.stderr, flush=True)
+
+    return tick
