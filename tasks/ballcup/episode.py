@@ -2,9 +2,9 @@
 
 Per rollout (:meth:`BallCupEpisode.run_episode`):
 
-1. **Start pose, ball at rest.** On a lockstep simulator with ``reset``: reset
-   the whole simulation to the DMP's start ``y0`` (the string hangs straight and
-   still). Otherwise (the real arm, a wall-clock simulator): a jerk-limited
+1. **Start pose, ball at rest.** On a simulator (a backend with ``reset``):
+   reset the whole simulation to the DMP's start ``y0`` (the string hangs
+   straight and still). Otherwise (the real arm): a jerk-limited
    Ruckig move to ``y0``, then hold there until the ball has been still for
    :attr:`EpisodeSettings.ball_still_time` (or :attr:`EpisodeSettings.settle_timeout`).
 2. **The movement.** The DMP stepper is the reference of
@@ -137,7 +137,7 @@ class BallCupEpisode:
         backend = self.backend
         backend.open()
         reset = getattr(backend, "reset", None)
-        if backend.lockstep and callable(reset):
+        if callable(reset):  # a simulator: start afresh
             # A fresh start: the arm is limp for no time while the simulation is
             # reset, and a new loop is made, so nothing of the previous rollout (the
             # last command the torque-rate check compares with) carries over.
