@@ -32,6 +32,7 @@ caused by all of it (its reward-to-go is the return at every step).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -186,11 +187,13 @@ class BallCupEpisode:
 
     # -- one rollout -------------------------------------------------------------------------
     def run_episode(self, params: np.ndarray, *, noise: np.ndarray | None = None,
-                    eps_t: np.ndarray | None = None) -> EpisodeResult:
+                    eps_t: np.ndarray | None = None,
+                    observer: Callable[[int, JointState], None] | None = None) -> EpisodeResult:
         """Execute DMP weights ``params``, shape (7 · n_basis,), once; see the module docstring.
 
         ``noise`` (T, 7) and ``eps_t`` (T, n_params) are per-step exploration of
-        learners that use it (see :meth:`wamctl.dmp.DMP.rollout`).
+        learners that use it (see :meth:`wamctl.dmp.DMP.rollout`). ``observer`` is
+        called after every tick of the movement and the hold (e.g. to render frames).
         """
         backend = self.backend
         start_info = self.go_to_start()
@@ -208,8 +211,10 @@ class BallCupEpisode:
         # the latest tracker sample, i.e. row k.
         ball[0] = backend.ball_position()
 
-        def record_ball(tick: int, _: JointState) -> None:
+        def record_ball(tick: int, state: JointState) -> None:
             ball[tick + 1 if lockstep else tick] = backend.ball_position()
+            if observer is not None:
+                observer(tick, state)
 
         result = self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log)
         n = log.n

@@ -79,6 +79,8 @@ from wamctl.model import WAM7_XML
 
 #: Body names used by the task and its tests.
 CUP_BODY = "cup"
+#: The camera videos are rendered from.
+VIDEO_CAMERA = "side"
 BALL_BODY = "ball"
 #: Site names: the rim centre and the centre of the cup's inner floor.
 RIM_SITE = "cup_rim"
@@ -281,7 +283,8 @@ def _add_environment(spec: mujoco.MjSpec) -> None:
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, -0.8],
                    size=[3, 3, 0.05], material="grid",
                    contype=_COLLIDE_ACTIVE[0], conaffinity=_COLLIDE_ACTIVE[1])
-    world.add_camera(name="side", pos=[0.75, -1.9, 0.75], xyaxes=[1, 0, 0, 0, 0.3, 1])
+    # a side view of the swing plane (x-z), wide enough for the ball flying over the cup
+    world.add_camera(name=VIDEO_CAMERA, pos=[0.45, -2.1, 0.85], xyaxes=[1, 0, 0, 0, 0.1, 1])
 
 
 def _add_cup(wrist: mujoco.MjsBody, config: BallCupConfig, frame: CupFrame,
