@@ -255,4 +255,44 @@ class BallCupEpisode:
         return out
 
 
-__all__ = ["BallCupEpisode", "EpisodeSettings"]
+
+
+
+def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | None = None
+                      ) -> tuple[BallCupEpisode, Any]:
+    """A lockstep simulator of the demonstration's scene and its episode runner.
+
+    Parameters
+    ----------
+    demo : path or wamctl.store.Demonstration, optional
+        Default: the built-in demonstration (``tasks/ballcup/demo.npz``).
+    hold : float
+        [s], see :class:`EpisodeSettings`.
+    physics_dt : float, optional
+        MuJoCo step [s] (default the scene's).
+
+    Returns
+    -------
+    episode : BallCupEpisode
+        On an opened sim backend (``episode.backend``; close it when done).
+    demonstration : wamctl.store.Demonstration
+    """
+    from pathlib import Path
+
+    from wamctl.backend import create_backend
+    from wamctl.store import Demonstration
+
+    from . import DEFAULT_DEMO
+    from .scene import build_spec
+
+    if not isinstance(demo, Demonstration):
+        demo = Demonstration.load(Path(demo) if demo is not None else DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    scene = dict(demo.meta.get("scene") or {})
+    if physics_dt is not None:
+        scene["physics_dt"] = physics_dt
+    config = BallCupConfig.from_dict(scene) if scene else BallCupConfig()
+    backend = create_backend("sim", period=dmp.dt, realtime=False, scene=build_spec(config))
+    backend.open()
+    return BallCupEpisode(backend, dmp, config, EpisodeSettings(hold=hold)), demo
+__all__ = ["BallCupEpisode", "EpisodeSettings", "simulated_episode"]

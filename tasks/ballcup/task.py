@@ -34,35 +34,24 @@ class BallCupTask(EpisodicTask):
 
     def __init__(self, demo: str | Path | None = None, hold: float = 1.0,
                  physics_dt: float | None = None) -> None:
-        from wamctl.dmp import DMP
         from wamctl.store import Demonstration
-
-        from .episode import EpisodeSettings
-        from .scene import BallCupConfig
 
         self.demo_path = Path(demo) if demo is not None else DEFAULT_DEMO
         self.demo = Demonstration.load(self.demo_path)
+        from wamctl.dmp import DMP
+
         self.dmp = DMP.from_dict(self.demo.dmp)
-        scene = dict(self.demo.meta.get("scene") or {})
-        if physics_dt is not None:
-            scene["physics_dt"] = physics_dt
-        self.config = BallCupConfig.from_dict(scene) if scene else BallCupConfig()
-        self.settings = EpisodeSettings(hold=hold)
+        self.hold, self.physics_dt = hold, physics_dt
         self._episode: Any = None
 
     # -- the simulator, built on first use (cheap construction in the parent process) ------
     @property
     def episode(self) -> Any:
+        """The :class:`~tasks.ballcup.episode.BallCupEpisode` on this process's simulator."""
         if self._episode is None:
-            from wamctl.backend import create_backend
+            from .episode import simulated_episode
 
-            from .episode import BallCupEpisode
-            from .scene import build_spec
-
-            backend = create_backend("sim", period=self.dmp.dt, realtime=False,
-                                     scene=build_spec(self.config))
-            backend.open()
-            self._episode = BallCupEpisode(backend, self.dmp, self.config, self.settings)
+            self._episode, _ = simulated_episode(self.demo, self.hold, self.physics_dt)
         return self._episode
 
     def close(self) -> None:
