@@ -97,9 +97,28 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
     return path
 
 
+def jsonable(value: Any) -> Any:
+    """``value`` with numpy scalars/arrays as Python numbers/lists and every
+    non-finite float as ``None`` (JSON has no NaN or infinity; a fault's
+    "value" of an instability is NaN)."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not np.isfinite(value):
+        return None
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
 def atomic_write_json(path: str | os.PathLike[str], document: Any) -> Path:
-    """:func:`atomic_write_bytes` of ``document`` as indented JSON (NaN not allowed)."""
-    text = json.dumps(document, indent=2, sort_keys=False, allow_nan=False, default=_json_default)
+    """:func:`atomic_write_bytes` of ``document`` as indented, strict JSON (see :func:`jsonable`)."""
+    text = json.dumps(jsonable(document), indent=2, sort_keys=False, allow_nan=False, default=_json_default)
     return atomic_write_bytes(path, (text + "\n").encode())
 
 
@@ -122,7 +141,8 @@ def npz_bytes(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None =
     for name, value in payload.items():
         if value.dtype == object:
             raise ValueError(f"array {name!r} has dtype object; records hold plain arrays only")
-    payload[_META_KEY] = np.array(json.dumps(dict(meta or {}), allow_nan=False, default=_json_default))
+    payload[_META_KEY] = np.array(json.dumps(jsonable(dict(meta or {})), allow_nan=False,
+                                             default=_json_default))
     np.savez(buffer, **payload)
     return buffer.getvalue()
 
@@ -207,7 +227,7 @@ class RunStore:
             raise RunDirectoryError(f"{path}: already exists and is not empty; pass it to --resume "
                                     f"to continue that run, or choose another --run-dir")
         (path / ROLLOUT_DIR).mkdir(parents=True, exist_ok=True)
-        document = json.loads(json.dumps(dict(config), allow_nan=False, default=_json_default))
+        document = json.loads(json.dumps(jsonable(dict(config)), allow_nan=False, default=_json_default))
         atomic_write_json(path / CONFIG_FILE, document)
         _fsync_dir(path.parent)
         return cls(path, document)
@@ -407,5 +427,5 @@ class Demonstration:
         return cls(arrays["times"], arrays["q"], arrays["dq"], arrays["ball"], dmp, meta)
 
 
-__all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "Demonstration", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
+__all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "Demonstration", "jsonable", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
            "atomic_write_bytes", "atomic_write_json", "npz_bytes", "read_npz"]

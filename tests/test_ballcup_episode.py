@@ -1,0 +1,159 @@
+"""One Ball-in-a-Cup rollout: determinism, the shipped demo's near miss, faults, the hardware start."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tasks.ballcup import DEFAULT_DEMO
+from tasks.ballcup.episode import BallCupEpisode, EpisodeSettings, simulated_episode
+from tasks.ballcup.scene import BallCupConfig, build_spec
+from wamctl import robot
+from wamctl.backend import Backend, create_backend
+from wamctl.dmp import DMP
+from wamctl.episodes import EpisodeManager
+from wamctl.errors import BackendError
+from wamctl.learners import make_learner
+from wamctl.store import Demonstration, RunStore
+
+
+@pytest.fixture(autouse=True)
+def _tmp_cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+
+
+@pytest.fixture(scope="module")
+def episode():
+    ep, _ = simulated_episode()
+    yield ep
+    ep.backend.close()
+
+
+@pytest.fixture(scope="module")
+def imitation(episode):
+    return episode.run_episode(episode.dmp.get_params())
+
+
+def test_imitation_misses_by_a_few_centimetres(imitation):
+    """The built-in demonstration: near the cup, not in (as Kober & Peters' robot)."""
+    assert not imitation.failed and not imitation.success
+    assert 0.02 < imitation.info["miss_m"] < 0.10
+    assert 0.3 < imitation.ret < 0.97
+    assert np.count_nonzero(imitation.rewards) == 1
+    assert imitation.ret == pytest.approx(np.exp(-100 * imitation.info["miss_m"] ** 2), abs=2e-3)
+
+
+def test_rollouts_are_deterministic_and_independent_of_history(episode, imitation):
+    rng = np.random.default_rng(5)
+    episode.run_episode(episode.dmp.get_params() + rng.normal(0, 30, imitation.arrays["q"].shape[1] * 31))
+    again = episode.run_episode(episode.dmp.get_params())
+    np.testing.assert_array_equal(again.rewards, imitation.rewards)
+    np.testing.assert_array_equal(again.arrays["ball"], imitation.arrays["ball"])
+
+
+def test_learner_rewards_fold_the_hold_into_the_last_step(episode, imitation):
+    learner = imitation.learner_rewards
+    assert learner.shape == (episode.dmp.n_steps,)
+    assert learner.sum() == pytest.approx(imitation.ret)
+    tick = imitation.info["crossing_tick"]
+    expected = tick if tick < episode.dmp.n_steps else episode.dmp.n_steps - 1
+    assert learner[expected] == pytest.approx(imitation.ret)
+
+
+def test_logs_are_aligned_the_ball_starts_under_the_cup(episode, imitation):
+    q, ball, rim = imitation.arrays["q"], imitation.arrays["ball"], imitation.arrays["rim"]
+    assert q.shape[0] == ball.shape[0] == rim.shape[0] == episode.n_ticks
+    np.testing.assert_allclose(q[0], episode.dmp.y0, atol=1e-6)
+    config = BallCupConfig()
+    drop = rim[0, 2] - ball[0, 2]
+    hang = config.cup_depth + config.cup_wall + config.string_length + config.ball_radius
+    assert drop == pytest.approx(hang, abs=0.01)  # the cup is nearly upright at y0
+
+
+def test_an_unstable_simulation_fails_every_rollout_and_is_reported(tmp_path):
+    """A destabilised string (no damping, no armature): each rollout is detected
+    as unstable, gets reward 0 and is stored as failed, never as data."""
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    unstable = BallCupConfig(string_damping=0.0, string_armature=0.0, string_mass=2e-4)
+    with create_backend("sim", scene=build_spec(unstable)) as backend:
+        runner = BallCupEpisode(backend, dmp, unstable)
+        store = RunStore.create(tmp_path / "run", {})
+        learner = make_learner("power", dmp.get_params(), structure=dmp.structure(), seed=0, sigma=10.0)
+        summary = EpisodeManager(runner, learner, store).run(3)
+    assert summary.failed == [1, 2, 3]
+    assert summary.returns == [0.0, 0.0, 0.0] and not any(summary.success)
+    for record in store.rollouts():
+        assert record.meta["failed"] and record.meta["fault"]["quantity"] == "unstable"
+        assert "unstable" in record.meta["fault"]["message"]
+        assert not record.rewards.any()
+    assert learner.mean == pytest.approx(dmp.get_params())  # nothing was learned from them
+
+
+class SimAsRobot(Backend):
+    """The simulated physics behind the plain Backend interface only (no reset):
+    what a real arm offers, so the hardware start path runs."""
+
+    name = "sim-as-robot"
+
+    def __init__(self, inner: Backend) -> None:
+        super().__init__(inner.period)
+        self.inner = inner
+        self.lockstep = inner.lockstep
+
+    def _open(self) -> None:
+        self.inner.open()
+
+    def _activate(self) -> None:
+        self.inner.activate()
+
+    def _deactivate(self) -> None:
+        self.inner.deactivate()
+
+    def _close(self) -> None:
+        self.inner.close()
+
+    def read(self):
+        state = self.inner.read()
+        self.fault = self.inner.fault
+        return state
+
+    def write(self, tau):
+        status = self.inner.write(tau)
+        self.fault = self.inner.fault
+        return status
+
+    def ball_position(self):
+        return self.inner.ball_position()
+
+
+def test_hardware_start_moves_to_y0_and_waits_for_a_still_ball():
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    inner = create_backend("sim", scene=build_spec())
+    with SimAsRobot(inner) as robot_like:
+        inner.reset(robot.START + np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.05]))  # J7 off
+        runner = BallCupEpisode(robot_like, dmp)
+        info = runner.go_to_start()
+        assert info["start"] == "move" and info["settle_s"] >= 0.5
+        # within the PD sag of the cup and ball, which the arm-only feed-forward omits
+        np.testing.assert_allclose(robot_like.read().q, dmp.y0, atol=0.015)
+        impatient = BallCupEpisode(robot_like, dmp, settings=EpisodeSettings(ball_still_speed=1e-9,
+                                                                             settle_timeout=0.6))
+        with pytest.raises(BackendError, match="did not come to rest"):
+            impatient.go_to_start()
+
+
+def test_a_backend_without_a_ball_is_refused():
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    with create_backend("sim") as plain:  # the stand scene: no ball
+        with pytest.raises(BackendError, match="ball"):
+            BallCupEpisode(plain, dmp).run_episode(dmp.get_params())
+
+
+def test_dmp_period_must_match_the_backend():
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    with create_backend("sim", period=0.001, scene=build_spec()) as backend:
+        with pytest.raises(ValueError, match="period"):
+            BallCupEpisode(backend, dmp)
