@@ -162,3 +162,11 @@ def test_teach_in_simulation_reproduces_the_built_in_demo(tmp_path, capsys):
     assert fresh.dmp == shipped.dmp, stale
     first, last = fresh.meta["cut"]
     assert 0 < first < last < fresh.times.size - 1  # cut at rest on both ends
+
+
+def test_nothing_is_written_when_the_backend_cannot_start(tmp_path, monkeypatch, capsys):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert main(["learn", "ballcup", "--view", "--rollouts", "1", "--run-dir", str(tmp_path / "run")]) == 1
+    assert "display" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

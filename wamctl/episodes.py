@@ -31,7 +31,6 @@ parameters into an :class:`EpisodeResult`. Tasks provide them
 from __future__ import annotations
 
 import math
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -335,10 +334,6 @@ class RichProgress:
 
     def final(self, summary: RunSummary) -> None:
         self.console.print(summary.final_line())
-
-
-def print_final(summary: RunSummary) -> None:  # pragma: no cover - trivial
-    print(summary.final_line(), file=sys.stderr)
 
 
 __all__ = ["PLOT_FILE", "RECENT_WINDOW", "EpisodeManager", "EpisodeResult", "EpisodeRunner",

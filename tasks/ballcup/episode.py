@@ -20,7 +20,9 @@ Per rollout (:meth:`BallCupEpisode.run_episode`):
 
 A rollout that stops early (a safety fault, an unstable simulation, a lost
 backend) is **failed**: all its rewards are zero, it is never a success, and its
-fault is in the result's ``info``; it is never used as data.
+fault is in the result's ``info``; it is never used as data. A rollout the
+operator stops (Ctrl-C: the loop brings the arm to rest) raises
+``KeyboardInterrupt`` instead: it says nothing about θ and is not stored.
 
 Reward for the learner
 ----------------------
@@ -46,7 +48,7 @@ from wamctl.dynamics import ArmDynamics
 from wamctl.episodes import EpisodeResult
 from wamctl.errors import BackendError
 from wamctl.loop import ControlLoop, EpisodeLog
-from wamctl.safety import SafetyLimits
+from wamctl.safety import INTERRUPTED, SafetyLimits
 
 from .kinematics import CupKinematics
 from .reward import ALPHA, ball_in_cup, rewards, rim_crossing
@@ -217,6 +219,9 @@ class BallCupEpisode:
                 observer(tick, state)
 
         result = self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log)
+        if result.fault is not None and result.fault.quantity == INTERRUPTED:
+            # the operator stopped the arm (Ctrl-C): not an outcome of θ, never data
+            raise KeyboardInterrupt(result.fault.message)
         n = log.n
         q = log.q[:n]
         ball_path = ball[:n].copy()

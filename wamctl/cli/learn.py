@@ -139,16 +139,19 @@ def build(config: dict[str, Any], source: str = "config.json", view: bool = Fals
         raise RunDirectoryError(f"{source}: malformed ({type(err).__name__}: {err})") from None
     if name == "sim":
         backend_spec["scene"] = build_spec(scene)
-    backend = create_backend(name, **backend_spec)
-    backend.open()
-    if view:
-        if name != "sim":
-            backend.close()
-            raise ConfigError("the viewer shows the simulation only", field="--view", value=True)
-        backend.open_viewer()
-    runner = BallCupEpisode(backend, dmp, scene, settings)
+    if view and name != "sim":
+        raise ConfigError("the viewer shows the simulation only", field="--view", value=True)
     learner = make_learner(_field(config, source, "learner"), dmp.get_params(), structure=dmp.structure(),
                            seed=_field(config, source, "seed"), **hyper)
+    backend = create_backend(name, **backend_spec)
+    backend.open()
+    try:
+        if view:
+            backend.open_viewer()
+        runner = BallCupEpisode(backend, dmp, scene, settings)
+    except BaseException:
+        backend.close()
+        raise
     return backend, runner, learner
 
 
@@ -177,11 +180,16 @@ def _run(args: argparse.Namespace) -> int:
     else:
         config = new_config(args)
         run_dir = args.run_dir or RUNS_DIR / f"ballcup-{_dt.datetime.now():%Y%m%d-%H%M%S}"
-        store = RunStore.create(run_dir, config)
-        source = str(store.path / "config.json")
+        if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
+            raise RunDirectoryError(f"{run_dir}: already exists and is not empty; pass it to --resume "
+                                    f"to continue that run, or choose another --run-dir")
+        source = "the command line"
     total = int(_field(config, source, "rollouts"))
+    # everything is checked and the robot is up before the run directory appears
     backend, runner, learner = build(config, source, view=args.view)
     with backend:
+        if args.resume is None:
+            store = RunStore.create(run_dir, config)
         manager = EpisodeManager(runner, learner, store, seed=config.get("seed"))
         done = manager.resume() if args.resume is not None else 0
         progress = RichProgress(total, done, description=f"ballcup seed {config.get('seed')}")
