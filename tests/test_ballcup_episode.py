@@ -157,3 +157,16 @@ def test_dmp_period_must_match_the_backend():
     with create_backend("sim", period=0.001, scene=build_spec()) as backend:
         with pytest.raises(ValueError, match="period"):
             BallCupEpisode(backend, dmp)
+
+
+def test_the_outcome_does_not_hinge_on_the_physics_step(imitation):
+    """At a 1 ms MuJoCo step the imitation misses by the same few centimetres (the
+    study's advice: check that 2 ms gives the same result as a finer step)."""
+    fine, _ = simulated_episode(physics_dt=0.001)
+    try:
+        result = fine.run_episode(fine.dmp.get_params())
+    finally:
+        fine.backend.close()
+    assert fine.backend.describe()["physics_dt_s"] == 0.001
+    assert not result.failed and not result.success
+    assert result.info["miss_m"] == pytest.approx(imitation.info["miss_m"], abs=0.01)
