@@ -21,11 +21,16 @@ This module is also the ``ballcup`` entry of the learning benchmark
 Defaults and the exploration knob
 ---------------------------------
 PoWER explores every DMP weight with a standard deviation σ_j per joint j,
-in weight units (the forcing units of :mod:`wamctl.dmp`). The weights of
-different joints act through different levers (a shoulder radian moves the cup
-~0.8 m, a wrist radian ~0.1 m), so σ is set per joint: :data:`EXPLORATION_SIGMA`.
-Record of what was tried (20 seeds × 100 rollouts each unless noted) is in
-:data:`TUNING_RECORD`.
+in weight units (the forcing units of :mod:`wamctl.dmp`; the imitated weights
+are of order 10–1000). σ is given per joint (``--sigma`` takes one value or
+seven), and the default :data:`EXPLORATION_SIGMA` is the same for all joints:
+σ = 10. With it, measured with ``wamctl bench learning --task ballcup
+--methods power --runs 20`` (20 seeds × 100 rollouts): the ball went into the
+cup within 100 rollouts in 20 of 20 runs, first success after 2–65 rollouts
+(median 19.5), the noise-free return of the mean rose from 0.70 (the
+imitation) to 0.98 ± 0.02, and 90 % (median) of the last 10 rollouts of a run
+were successes. What else was tried is in :data:`TUNING_RECORD`.
+"""
 """
 from __future__ import annotations
 
@@ -46,8 +51,19 @@ EXPLORATION_SIGMA: tuple[float, ...] = (10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0
 #: The other PoWER hyper-parameters (Kober's: 10 best rollouts, constant σ).
 POWER_HYPER: dict[str, Any] = {"n_best": 10, "weighting": "q", "w_form": "diagonal",
                                "exploration": "episode"}
-#: What was tried for σ (filled in by measurement; see the report/README).
-TUNING_RECORD: tuple[dict[str, Any], ...] = ()
+#: What was tried for σ (uniform over joints; rollouts to the first success).
+#: "seeds" = independent PoWER runs of 100 rollouts from the built-in demo.
+TUNING_RECORD: tuple[dict[str, Any], ...] = (
+    {"sigma": 10.0, "seeds": 20, "success_within_100": 20, "first_success_median": 19.5,
+     "first_success_range": (2, 65), "final_return_mean": 0.982, "last10_success_median": 0.9,
+     "note": "chosen: fast enough, and the learned mean is consistently good"},
+    {"sigma": 20.0, "seeds": 3, "first_success": (2, 6, 7), "last10_return_mean": (0.78, 0.85, 0.54),
+     "note": "first success as fast, but noisier rollouts late in the run"},
+    {"sigma": 40.0, "seeds": 3, "first_success": (2, 6, 7), "last10_return_mean": (0.45, 0.65, 0.24),
+     "note": "exploration too wide: most late rollouts miss"},
+    {"sigma": 10.0, "seeds": 3, "first_success": (5, 42, 8), "last10_return_mean": (0.77, 0.93, 0.78),
+     "note": "first screening at sigma 10 (seeds 0-2, learnrun script)"},
+)
 
 
 def power_hyper(n_basis: int, sigma: tuple[float, ...] = EXPLORATION_SIGMA) -> dict[str, Any]:
