@@ -31,14 +31,12 @@ cup within 100 rollouts in 20 of 20 runs, first success after 2–65 rollouts
 imitation) to 0.98 ± 0.02, and 90 % (median) of the last 10 rollouts of a run
 were successes. What else was tried is in :data:`TUNING_RECORD`.
 """
-"""
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 
 #: The built-in demonstration (``tools/make_ballcup_demo.py`` regenerates it).
 DEFAULT_DEMO: Path = Path(__file__).resolve().parent / "demo.npz"

@@ -383,10 +383,5 @@ def build_model(config: BallCupConfig | None = None) -> mujoco.MjModel:
     return build_spec(config).compile()
 
 
-def string_dofs(model: mujoco.MjModel) -> np.ndarray:
-    """Indices into ``qvel`` of the string's hinges (everything after the 7 arm joints)."""
-    return np.arange(robot.N_JOINTS, model.nv)
-
-
 __all__ = ["BALL_BODY", "BOTTOM_SITE", "CUP_BODY", "RIM_SITE", "BallCupConfig", "CupFrame",
-           "build_model", "build_spec", "cup_frame", "string_dofs", "tool_rotation_at_start"]
+           "build_model", "build_spec", "cup_frame", "tool_rotation_at_start"]
