@@ -33,7 +33,7 @@ demonstration's *imitation* brings the ball near the cup but not in, as Kober
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import mujoco
