@@ -170,3 +170,47 @@ def test_the_outcome_does_not_hinge_on_the_physics_step(imitation):
     assert fine.backend.describe()["physics_dt_s"] == 0.001
     assert not result.failed and not result.success
     assert result.info["miss_m"] == pytest.approx(imitation.info["miss_m"], abs=0.01)
+
+
+def test_an_episode_over_can_takes_the_ball_from_udp_only():
+    """The same episode code on the CAN backend against the virtual WAM (MuJoCo
+    behind the pucks, ball-in-a-cup scene, ball positions over loopback UDP): the
+    start is a Ruckig move plus a wait for a still ball, and the ball path comes
+    from the UDP stream. The loop runs on the wall clock here, so on a busy machine
+    the rollout may trip a limit; then it must be reported as failed with zero reward."""
+    import socket
+    import uuid
+
+    can = pytest.importorskip("can")
+    from drivers.can import CanBackend, MujocoArm, VirtualWam
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    channel = f"ballcup-{uuid.uuid4().hex}"
+    wam_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    physics = MujocoArm(scene=build_spec(), q0=robot.START)
+    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address).start()
+    backend = CanBackend(bus=host_bus, ball_udp=address, zeroing="home", wake_time=0.02,
+                         reply_timeout=0.05, query_timeout=0.2, probe_timeout=0.1, activate_timeout=2.0)
+    dmp = DMP.from_dict(Demonstration.load(DEFAULT_DEMO).dmp)
+    try:
+        backend.open()
+        wam.press("activate")
+        result = BallCupEpisode(backend, dmp).run_episode(dmp.get_params())
+    finally:
+        backend.close()
+        wam.stop()
+        physics.close()
+        wam_bus.shutdown()
+        host_bus.shutdown()
+    assert result.info["start"] == "move" and result.info["settle_s"] >= 0.5
+    ball = result.arrays["ball"]
+    assert np.isfinite(ball).all(axis=1).mean() > 0.95   # a position (almost) every tick
+    assert ball[0, 2] < result.arrays["rim"][0, 2] - 0.4  # hanging under the cup at the start
+    if result.failed:
+        assert result.info["fault"]["message"] and not result.rewards.any()
+    else:
+        assert result.info["ticks"] == dmp.n_steps + int(round(1.0 / backend.period))
+        assert 0.0 <= result.ret <= 1.0
