@@ -55,8 +55,10 @@ TUNING_RECORD: tuple[dict[str, Any], ...] = (
     {"sigma": 10.0, "seeds": 20, "success_within_100": 20, "first_success_median": 19.5,
      "first_success_range": (2, 65), "final_return_mean": 0.982, "last10_success_median": 0.9,
      "note": "chosen: fast enough, and the learned mean is consistently good"},
-    {"sigma": 20.0, "seeds": 3, "first_success": (2, 6, 7), "last10_return_mean": (0.78, 0.85, 0.54),
-     "note": "first success as fast, but noisier rollouts late in the run"},
+    {"sigma": 20.0, "seeds": 20, "success_within_100": 20, "first_success_median": 9.0,
+     "first_success_range": (1, 43), "last10_return_mean": 0.76,
+     "note": "first success sooner, but the late rollouts scatter more (mean return of the "
+             "last 10: 0.76); seeds 0-19 of numpy.random.default_rng"},
     {"sigma": 40.0, "seeds": 3, "first_success": (2, 6, 7), "last10_return_mean": (0.45, 0.65, 0.24),
      "note": "exploration too wide: most late rollouts miss"},
     {"sigma": 10.0, "seeds": 3, "first_success": (5, 42, 8), "last10_return_mean": (0.77, 0.93, 0.78),
