@@ -163,11 +163,10 @@ class BallCupEpisode:
         hold = JointTracking(self.dynamics, TrajectoryReference(self.dmp.y0[None, :]), **self._gains)
         needed = max(1, int(round(s.ball_still_time / period)))
         limit = int(math.ceil(s.settle_timeout / period))
-        state = {"last": None, "still": 0, "ticks": 0}
+        state: dict[str, Any] = {"last": None, "still": 0}   # last position, still ticks in a row
 
         def watch(tick: int, _: JointState) -> None:
             position = self.backend.ball_position()
-            state["ticks"] = tick + 1
             if position is None or not np.all(np.isfinite(position)):
                 state["still"] = 0
             elif state["last"] is not None:
