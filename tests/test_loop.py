@@ -294,3 +294,31 @@ def _realtime_roundtrip(conn):
     during = snapshot()
     restore()
     conn.send((grant, during, snapshot()))
+
+
+def test_rate_limit_history_is_dropped_when_the_backend_was_deactivated_between_runs():
+    """A run after deactivate()/activate() starts from zero torque: a large first
+    command is bounded in magnitude only, not measured against the last run's torque."""
+    from loop_fakes import FakeArm
+    from wamctl.controllers import GravityCompensation
+    from wamctl.dynamics import ArmDynamics
+    from wamctl.loop import ControlLoop
+    from wamctl import robot
+
+    dyn = ArmDynamics()
+    arm = FakeArm(q0=robot.START, dynamics=dyn)
+    arm.open()
+    loop = ControlLoop(arm, dyn)
+    assert loop.run(GravityCompensation(dyn), 5).ok
+    arm.deactivate()
+
+    class Step:  # a constant torque far (in rate terms) from the last gravity torque
+        def reset(self, state):
+            pass
+
+        def update(self, tick, state, tau_out):
+            tau_out[:] = 0.0
+            tau_out[1] = -0.9 * robot.TORQUE_LIMIT[1]
+
+    result = loop.run(Step(), 1)
+    assert result.fault is None or result.fault.quantity != "torque_rate"

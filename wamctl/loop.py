@@ -270,6 +270,9 @@ class ControlLoop:
         backend, clock, safety = self.backend, self.clock, self.safety
         record = FaultRecord(self.record_ticks)  # per run: results keep their own
         backend.open()
+        # only a backend that stayed active since our last run still holds our
+        # last command; one deactivated in between starts from zero torque
+        continues = self._continues and backend.is_active
         backend.activate()
         stop_ticks = max(1, math.ceil(STOP_DURATION / self.period))
         capacity = n_ticks + stop_ticks
@@ -290,7 +293,7 @@ class ControlLoop:
             self.stop.reset(state)
             # a backend still active after a clean run keeps our last command:
             # the first new command must not jump away from it either
-            safety.reset(state, tau_sent if self._continues and backend.is_active else None)
+            safety.reset(state, tau_sent if continues else None)
         self._continues = False
 
         gc_was_enabled = gc.isenabled()
