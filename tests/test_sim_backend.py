@@ -81,13 +81,9 @@ def test_registry_reports_a_missing_driver_clearly(monkeypatch):
         create_backend("nope")
 
 
-def test_can_backend_not_available_until_its_driver_exists():
-    try:
-        backend_module.backend_class("can")
-    except BackendNotAvailableError as err:
-        assert "backend 'can' is not available" in str(err)
-    else:
-        pytest.skip("the CAN driver exists now")
+def test_registry_resolves_every_backend_to_a_backend_class():
+    for name in backend_module.BACKENDS:
+        assert issubclass(backend_module.backend_class(name), backend_module.Backend)
 
 
 # -- lockstep clock and determinism -------------------------------------------------
