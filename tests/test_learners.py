@@ -253,6 +253,49 @@ def test_fdg_recovers_a_linear_return_exactly():
     np.testing.assert_allclose(learner.mean, [1.0 + 0.5 * 2.0, -1.0 - 0.5 * 3.0], rtol=1e-6)
 
 
+def quadratic_return(theta: np.ndarray) -> np.ndarray:
+    """A smooth return with its optimum at (1, -2, 0.5), as a one-step reward."""
+    return np.array([-np.sum((theta - np.array([1.0, -2.0, 0.5])) ** 2)])
+
+
+def test_fdg_per_parameter_perturbation_is_scalar_fdg_in_scaled_coordinates():
+    # θ_B = s ⊙ θ_A with J_B(θ_B) = J_A(θ_B / s): FDG with δ_B = δ s (max s = 1) must walk
+    # the same path as scalar-δ FDG on J_A, since its step is preconditioned by (δ/δ_max)².
+    scale = np.array([1.0, 1e-3, 0.05])
+    a = make_learner("fdg", np.zeros(3), seed=5, perturbation=0.1, step_size=0.2)
+    b = make_learner("fdg", np.zeros(3), seed=5, perturbation=0.1 * scale, step_size=0.2)
+    np.testing.assert_allclose(b.preconditioner, scale**2)
+    for _ in range(5 * a.batch_size):
+        sa, sb = a.ask(), b.ask()
+        assert np.all(np.abs(sb.params - b.mean) <= 0.1 * scale)
+        a.tell(sa, quadratic_return(sa.params))
+        b.tell(sb, quadratic_return(sb.params / scale))
+    np.testing.assert_allclose(b.mean / scale, a.mean, rtol=1e-9, atol=1e-12)
+    assert np.linalg.norm(a.mean - [1.0, -2.0, 0.5]) < np.linalg.norm([1.0, -2.0, 0.5])
+
+
+def test_fdg_rejects_a_perturbation_of_the_wrong_length():
+    with pytest.raises(ValueError, match="perturbation"):
+        make_learner("fdg", np.zeros(3), seed=0, perturbation=[0.1, 0.2])
+
+
+def test_enac_default_batch_is_2n_and_its_regression_is_least_squares():
+    sigma = 0.5
+    learner = make_learner("enac", np.zeros(2), TINY, seed=4, step_size=1.0, sigma=sigma)
+    assert learner.batch_size == 4                               # 2n, Kober's eNAC sample
+    rewards = TINY_REWARDS + [np.array([0.3, 0.8])]
+    samples = [learner.ask() for _ in rewards]
+    for i, (s, r) in enumerate(zip(samples, rewards)):
+        learner.tell(s, r)
+        if i < 3:                                                # no update before 2n rollouts
+            np.testing.assert_array_equal(learner.mean, np.zeros(2))
+    design = np.array([[*scores_by_hand(s.noise, sigma).sum(axis=0), 1.0] for s in samples])
+    R = np.array([r.mean() for r in rewards])
+    solution, residual, *_ = np.linalg.lstsq(design, R, rcond=None)
+    assert residual[0] > 1e-6                                    # over-determined: noise is averaged
+    np.testing.assert_allclose(learner.mean, solution[:2], rtol=1e-8)
+
+
 def test_vpg_reinforce_optimal_baseline_by_hand():
     sigma = 0.5
     learner, samples = run_batch("vpg", TINY_REWARDS, sigma=sigma, batch_size=3, estimator="reinforce")

@@ -11,6 +11,9 @@ regression form
     \Psi_j = \Bigl[\textstyle\sum_t\psi_{j,t}^\top,\ 1\Bigr],
 
 needing M ≥ n + 1 rollouts (else the pseudo-inverse gives the minimum-norm solution).
+The default is M = 2n, as Kober's eNAC sample: with M = n + 1 the regression is exactly
+determined, so nothing averages the noise out and an occasional near-singular batch
+throws θ far off whatever the step size (1 of 20 reach runs diverged at every α).
 
 ``baseline="time"`` (Table 6), with :math:`\Psi_{j,k} = \sum_{l\le k}\psi_{j,l}` and
 :math:`\Sigma_j` the sum over the M rollouts (sums, not means, are what make the M in Q
@@ -38,6 +41,8 @@ from ._batch import ActionNoise, BatchLearner
 from ._common import choice, episode_return, positive
 from .base import PolicyStructure, Sample
 
+#: Default rollouts per update, × n_params (Kober's eNAC sample: 2·n_rfs).
+DEFAULT_BATCH_FACTOR = 2
 #: Above this condition number a solve uses the pseudo-inverse.
 MAX_CONDITION = 1e12
 
@@ -83,7 +88,8 @@ class ENAC(BatchLearner):
     sigma : float or ndarray, shape (n_dims,)
         Action noise standard deviation per dimension.
     batch_size : int, optional
-        Rollouts per update; default n_params + 1 (constant baseline needs that many).
+        Rollouts per update M; default 2 n_params (:data:`DEFAULT_BATCH_FACTOR`; the
+        constant baseline needs at least n + 1).
     step_size : float
         α.
     baseline : {"constant", "time"}
@@ -96,7 +102,7 @@ class ENAC(BatchLearner):
                  seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0,
                  batch_size: int | None = None, step_size: float = 0.1, baseline: str = "constant") -> None:
         n = np.size(theta0)
-        super().__init__(theta0, structure, seed, n + 1 if batch_size is None else batch_size)
+        super().__init__(theta0, structure, seed, DEFAULT_BATCH_FACTOR * n if batch_size is None else batch_size)
         self.exploration = ActionNoise(self.structure, sigma)
         self.step_size = positive(step_size, "step_size")
         self.baseline = choice(baseline, "baseline", ("constant", "time"))
