@@ -10,12 +10,22 @@ the best point's neighbours, :func:`refine`) for
 disjoint from the benchmark's, scores it, and stores the grid, every score and
 the chosen point. ``EpisodicTask.default_hyper`` reads the chosen points.
 
-Score of a grid point (higher is better), from the mean curve over runs at the
-log-spaced evaluation points after ≥ 1 rollout, so that both speed and final
-level count:
+Score of a grid point (higher is better), ONE criterion for every method and task:
+the area under the learning curve on the paper's axes, per run, averaged over runs,
 
-* reaching tasks: mean of −log10(cost) (the paper's log-log view);
-* other tasks: mean of the return.
+.. math::
+    S = \frac{1}{R}\sum_{r=1}^{R} \frac{1}{\log N - \log n_0}
+        \int_{\log n_0}^{\log N} y_r(n)\, d\log n,
+
+with :math:`y = -\log_{10}(\text{cost})` on the reaching tasks (Kober's Fig. 1 is
+log-log) and y = the return elsewhere (the swing-up's exp-transformed return, Fig. 3),
+:math:`n_0` = :data:`SCORE_FROM` = 20 rollouts (Fig. 1 omits the first 20) and N the
+budget; y is interpolated linearly in log n between the evaluation points. Every decade
+of rollouts weighs the same, so a method scores well only if it reaches a good level
+early *and* keeps improving to the end: "reaches the final level in fewer rollouts"
+and the final level itself, as the acceptance reads. (The previous score averaged the
+mean curve over the evaluation points from rollout 1 on, which weighed the first
+decade — where batch methods have not updated yet — as much as the last.)
 
 A point scores −inf (and the reason is recorded) if any of its runs fails (a
 diverging step size drives θ to inf/NaN) or ends with a lower return than θ0:
@@ -70,10 +80,20 @@ EXPLORATION_UNIT: dict[str, Callable[[int], list[float]]] = {
     "kober1d": lambda n: [math.sqrt(4000.0)] * n,  # Kober's σ² = 4000
     "swingup": lambda n: [300.0] * (n - 1) + [0.3],
 }
+#: The score integrates the curve from this many rollouts on (Kober's Fig. 1 omits the first 20).
+SCORE_FROM = 20
+#: The criterion, as stored in tasks/tuning.json.
+CRITERION = (f"mean over runs of the area under the run's curve on log10(rollouts) from {SCORE_FROM} to the "
+             "budget, normalised by the log range; curve = -log10(cost) on reaching tasks, the return "
+             "otherwise; points with a failed run or a run ending below theta0 are excluded")
+#: Samples of the uniform log-rollout grid on which the area is taken.
+AREA_SAMPLES = 400
 #: Half-decade grids of exploration multipliers, decade grids of step sizes.
 SIGMA_FACTORS = (0.03, 0.1, 0.3, 1.0, 3.0)
 ACTION_NOISE_FACTORS = (0.001, 0.01, 0.1, 1.0)  # white noise per step on the forcing term
 STEP_SIZES = tuple(10.0 ** k for k in range(-3, 9))  # Kober: FD 1e5, eNAC 1e8
+#: Sizes of PoWER's and RWR's importance samplers (Kober: 10).
+POWER_N_BEST = (5, 10, 20)
 #: A run "ends below θ0" if its final return is lower by more than this fraction of |R(θ0)|.
 STABILITY_TOLERANCE = 1e-3
 #: Stage 3: fresh runs that the chosen point must survive, and how many fall-backs to try.
@@ -95,14 +115,18 @@ def grid_for(method: str, unit: list[float]) -> Grid:
     """Stage-1 grid of ``method`` for a task whose exploration unit is ``unit``.
 
     Parameter-space explorers (PoWER, PI^BB, CMA-ES) get σ = k·unit, PoWER and PI^BB
-    with and without their own exploration adaptation; action-noise
-    learners (VPG, eNAC, RWR) explore one scalar σ per step on the forcing term, in
-    units of the weights' unit; FDG perturbs all parameters by U(−δ, δ).
+    with and without their own exploration adaptation (PoWER also per-step Q or
+    return weighting and the importance sampler's size); action-noise learners (VPG,
+    eNAC, RWR) explore one scalar σ per step on the forcing term, in units of the
+    weights' unit (eNAC with 2n or 4n rollouts per update, RWR with 5/10/20 best);
+    FDG perturbs parameter k by U(−δ_k, δ_k), δ = k·unit, with n + 1 or 2n rollouts.
     """
     weight_unit = unit[0]
-    if method == "power":  # constant σ (Kober's sample 1) or adapted σ (sample 2)
-        return [{"sigma": _scaled(unit, k), "adapt_variance": adapt}
-                for adapt in (False, True) for k in SIGMA_FACTORS]
+    n = len(unit)
+    if method == "power":  # Kober's samples 1 (Q, constant σ) and 2 (return, adapted σ) and their mixes
+        return [{"sigma": _scaled(unit, k), "adapt_variance": adapt, "weighting": weighting, "n_best": best}
+                for adapt in (False, True) for weighting in ("q", "return") for best in POWER_N_BEST
+                for k in SIGMA_FACTORS]
     if method == "pibb":
         return [{"sigma": _scaled(unit, k), "adapt_covariance": adapt}
                 for adapt in (False, True) for k in SIGMA_FACTORS]
@@ -112,7 +136,8 @@ def grid_for(method: str, unit: list[float]) -> Grid:
                 | ({} if uniform else {"options": {"CMA_stds": [u / weight_unit for u in unit]}})
                 for k in SIGMA_FACTORS]
     if method == "rwr":
-        return [{"sigma": float(f"{k * weight_unit:.6g}")} for k in (0.01, 0.03) + SIGMA_FACTORS]
+        return [{"sigma": float(f"{k * weight_unit:.6g}"), "n_best": best}
+                for best in POWER_N_BEST for k in (0.01, 0.03) + SIGMA_FACTORS]
     if method == "vpg":
         return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a}
                 for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
@@ -120,11 +145,11 @@ def grid_for(method: str, unit: list[float]) -> Grid:
         # 2n rollouts per update as Kober's eNAC sample: with the minimal n + 1 the
         # regression is exactly determined and an occasional near-singular batch
         # throws θ far off for any step size (1 of 20 reach runs at every α).
-        return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a, "batch_size": 2 * len(unit)}
-                for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
-    if method == "fdg":
-        return [{"perturbation": float(f"{k * weight_unit:.6g}"), "step_size": a}
-                for k in (0.001, 0.01, 0.1) for a in STEP_SIZES]
+        return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a, "batch_size": m * n}
+                for m in (2, 4) for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
+    if method == "fdg":  # δ per parameter in the task's unit (the swing-up goal is in rad)
+        return [{"perturbation": _scaled(unit, k), "step_size": a, "batch_size": m}
+                for m in (n + 1, 2 * n) for k in (0.001, 0.01, 0.1, 1.0) for a in STEP_SIZES]
     raise KeyError(method)
 
 
@@ -155,15 +180,30 @@ def _safe_run(spec: RunSpec) -> tuple[list[float] | None, str | None]:
     return curve.tolist(), None
 
 
-def score(curves: list[list[float]], reaching: bool) -> float:
-    """Mean over evaluation points ≥ 1 rollout of the mean curve (−log10 cost if reaching)."""
-    mean = np.mean(np.asarray(curves, dtype=float), axis=0)[1:]
+def score(curves: list[list[float]], points: tuple[int, ...], reaching: bool,
+          start: int = SCORE_FROM) -> float:
+    """The tuning criterion (module docstring): mean over runs of the normalised area
+    under y(log n) from ``start`` to the budget.
+
+    Parameters
+    ----------
+    curves : list of list of float, shape (runs, len(points))
+        Returns of the mean policy at ``points``.
+    points : tuple of int
+        Rollout counts, increasing, ending at the budget N > ``start``.
+    reaching : bool
+        y = −log10(−return) if True (a cost ≤ 0 scores −inf), else the return.
+    """
+    values = np.asarray(curves, dtype=float)
     if reaching:
-        cost = -mean
-        if np.any(cost <= 0):
+        if np.any(values >= 0):
             return -math.inf
-        return float(np.mean(-np.log10(cost)))
-    return float(np.mean(mean))
+        values = -np.log10(-values)
+    x = np.asarray(points, dtype=float)
+    log_n = np.linspace(math.log10(start), math.log10(x[-1]), AREA_SAMPLES)
+    log_x = np.log10(np.maximum(x, 0.5))                 # point 0 (θ0) sits left of rollout 1
+    areas = [np.mean(np.interp(log_n, log_x, y)) for y in values]   # uniform grid: area / range
+    return float(np.mean(areas))
 
 
 def _map_with_progress(pool: ProcessPoolExecutor, specs: list[RunSpec]) -> list[tuple[list[float] | None, str | None]]:
@@ -199,7 +239,7 @@ def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
             worse = [c for c in curves if c[-1] < c[0] - STABILITY_TOLERANCE * abs(c[0])]
             if worse:  # a run that ends below θ0's return: the step "destabilises the convergence"
                 errors = [f"unstable: {len(worse)} of {runs} runs ended below the initial return"]
-        value = -math.inf if errors else score(curves, load_task(task).is_reaching)
+        value = -math.inf if errors else score(curves, eval_points(TUNE_BUDGET[task]), load_task(task).is_reaching)
         row: dict[str, Any] = {"hyper": hyper, "score": value if math.isfinite(value) else None,
                                "final_mean": None if errors else float(np.mean([c[-1] for c in curves]))}
         if errors:
@@ -264,11 +304,11 @@ def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[
     for (task, method), rows in results.items():
         best = chosen[task, method]
         table[task][method] = {"grid": rows, "chosen": best["hyper"] if best else {},
-                               "chosen_score": best["score"] if best else None}
+                               "chosen_score": best["score"] if best else None, "criterion": CRITERION}
         print(f"  {task:9s} {method:6s} score {best['score'] if best else None!s:>22} "
               f"chosen {best['hyper'] if best else None}", file=sys.stderr)
     table["_meta"] = {t: {"runs": runs, "seed": TUNE_SEED, "budget": TUNE_BUDGET[t],
-                          "score": "mean over eval points >= 1 of the mean curve; -log10(cost) if reaching",
+                          "score": CRITERION,
                           "exploration_unit": units[t], "check_runs": CHECK_RUNS,
                           "last_tuning_wall_s": round(wall, 1), "workers": workers}
                       for t in tasks}
