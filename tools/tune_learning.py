@@ -36,7 +36,8 @@ Exploration magnitudes are grid multipliers of a per-task unit
 (:data:`EXPLORATION_UNIT`, in the units of θ: DMP weights, and rad for the
 swing-up goal); step sizes are log-spaced.
 
-Usage (from the repository root, ~10 min on 2 cores)::
+Usage (from the repository root; reach, viapoint and swingup × the paper's five methods
+take ≈ 20–25 min on 2 cores shared with other work, PoWER's rollouts being the dearest)::
 
     PYTHONPATH=$PWD python tools/tune_learning.py [--tasks reach,viapoint] [--methods power,enac]
                                                   [--runs 5] [--workers 2]
@@ -93,7 +94,7 @@ SIGMA_FACTORS = (0.03, 0.1, 0.3, 1.0, 3.0)
 ACTION_NOISE_FACTORS = (0.001, 0.01, 0.1, 1.0)  # white noise per step on the forcing term
 STEP_SIZES = tuple(10.0 ** k for k in range(-3, 9))  # Kober: FD 1e5, eNAC 1e8
 #: Sizes of PoWER's and RWR's importance samplers (Kober: 10).
-POWER_N_BEST = (5, 10, 20)
+POWER_N_BEST = (3, 5, 10, 20)
 #: A run "ends below θ0" if its final return is lower by more than this fraction of |R(θ0)|.
 STABILITY_TOLERANCE = 1e-3
 #: Stage 3: fresh runs that the chosen point must survive, and how many fall-backs to try.
@@ -118,7 +119,7 @@ def grid_for(method: str, unit: list[float]) -> Grid:
     with and without their own exploration adaptation (PoWER also per-step Q or
     return weighting and the importance sampler's size); action-noise learners (VPG,
     eNAC, RWR) explore one scalar σ per step on the forcing term, in units of the
-    weights' unit (eNAC with 2n or 4n rollouts per update, RWR with 5/10/20 best);
+    weights' unit (eNAC with 2n or 4n rollouts per update, RWR with 3/5/10/20 best);
     FDG perturbs parameter k by U(−δ_k, δ_k), δ = k·unit, with n + 1 or 2n rollouts.
     """
     weight_unit = unit[0]
