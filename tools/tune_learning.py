@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Tune every learner's open parameters per task on a small grid; write ``tasks/tuning.json``.
+r"""Tune every learner's open parameters per task on a small grid; write ``tasks/tuning.json``.
 
 Kober & Peters (2008, §3.2): "All open parameters were manually optimized for each
 algorithm in order to maximize the performance while not destabilizing the
