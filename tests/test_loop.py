@@ -159,7 +159,9 @@ def test_wall_clock_accounting_with_fake_time():
             fake.advance(5_000_000 if tick in slow else 500_000)
 
     arm = _arm()
-    result = ControlLoop(arm, DYN, clock=clock).run(Work(DYN), 100)
+    # ticks 11 and 12 are both released >= 1 period late and ticks 10, 11 are
+    # slow: an overrun burst the default policy stops (test_faults_loop); here only counted
+    result = ControlLoop(arm, DYN, clock=clock, overrun=None).run(Work(DYN), 100)
     s = result.stats
     assert result.ok and s.ticks == 100 and s.clock == "wall"
     assert s.compute_us["p50"] == pytest.approx(500, abs=2)

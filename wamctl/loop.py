@@ -12,7 +12,8 @@ beyond the small wrappers numpy and Pinocchio return)::
 
     lateness_k = clock.wait()
     state      = backend.read()                    # ERROR -> backend fault
-    controller.update(k, state, tau_cmd)           # compute_k starts
+    overrun    = the overrun policy's limit reached (see below)
+    controller.update(k, state, tau_cmd)           # compute_k starts (skipped on overrun)
     fault      = safety.check(k, state, tau_cmd)   # compute_k ends
     tau_sent   = tau_cmd, or the damping stop (clipped) if fault
     record[k] = log[k] = (t, q, dq, tau_sent)
@@ -32,6 +33,22 @@ backend cannot be trusted to execute commands: it is idled at once. Either way
 :meth:`ControlLoop.run` *returns* (errors are status values inside the loop)
 and :meth:`LoopResult.raise_for_fault` turns the fault into
 :class:`wamctl.errors.SafetyFault` with the :class:`~wamctl.safety.FaultRecord`.
+
+An *overrun burst* is a fault too (:class:`OverrunPolicy`): while the loop
+runs late the backend holds the previous torque (on the real arm the pucks
+keep the last current), so a loop that cannot keep its rate must stop the
+arm. Two signs, each counted over consecutive ticks:
+
+* *slow ticks*: the tick's own work (read .. write) took at least one period
+  (a controller too slow). ``slow_ticks = 2`` in a row: a burst whose first
+  slow tick is ``k`` is stopped at tick ``k + 2``.
+* *late releases*: the tick was released at least one period late (an
+  overloaded host). A lone late release is a scheduling hiccup (under
+  SCHED_OTHER a 4 ms time slice, a few per thousand ticks on a busy
+  machine, now and then two in a row); ``late_releases = 3`` in a row is not.
+
+On the tick that completes a burst the controller is not called and the
+damping stop goes out instead. The lockstep clock is never late.
 
 Ticks are *executed* ticks: ``tick`` counts the controller calls, so a
 reference indexed by tick lags the wall clock by the periods skipped after an
@@ -60,6 +77,27 @@ from .safety import Fault, FaultRecord, SafetyLimits, SafetyMonitor
 STOP_VELOCITY = 0.05
 #: ... or for at most this long [s]; then the backend is idled.
 STOP_DURATION = 0.5
+
+
+@dataclass(frozen=True)
+class OverrunPolicy:
+    """When running late stops the arm (fault ``"overrun"``).
+
+    Attributes
+    ----------
+    slow_ticks : int
+        Consecutive ticks whose read .. write took >= one period.
+    late_releases : int
+        Consecutive ticks released >= one period late.
+    """
+
+    slow_ticks: int = 2
+    late_releases: int = 3
+
+    def __post_init__(self) -> None:
+        for name in ("slow_ticks", "late_releases"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"OverrunPolicy.{name} must be >= 1, got {getattr(self, name)!r}")
 
 
 @dataclass
@@ -221,11 +259,15 @@ class ControlLoop:
         :class:`WallClock` at ``backend.period``.
     record_ticks : int
         Length of the fault record.
+    overrun : OverrunPolicy or None
+        When running late stops the arm (fault ``"overrun"``); ``None`` only
+        counts overruns (a benchmark of an overloaded host, never a run that
+        moves a real arm).
     """
 
     def __init__(self, backend: Backend, dynamics: ArmDynamics | None = None,
                  limits: SafetyLimits | None = None, clock: Clock | None = None,
-                 record_ticks: int = 50) -> None:
+                 record_ticks: int = 50, overrun: OverrunPolicy | None = OverrunPolicy()) -> None:
         self.backend = backend
         self.dynamics = dynamics if dynamics is not None else ArmDynamics()
         self.limits = limits if limits is not None else SafetyLimits()
@@ -239,6 +281,7 @@ class ControlLoop:
         self.safety = SafetyMonitor(self.limits, self.period)
         self.stop = DampingStop(self.dynamics)
         self.record_ticks = int(record_ticks)
+        self.overrun = overrun
         self._tau_cmd = np.zeros(robot.N_JOINTS)
         self._tau_sent = np.zeros(robot.N_JOINTS)
         self._continues = False  # the backend still holds our last command
@@ -296,6 +339,11 @@ class ControlLoop:
         gc_was_enabled = gc.isenabled()
         gc.disable()  # a gen-1 collection is ~1 ms: never inside a tick
         now_ns = clock.now_ns
+        period_ns = round(self.period * 1e9)
+        never = n_ticks + 1
+        slow_limit = self.overrun.slow_ticks if self.overrun is not None else never
+        late_limit = self.overrun.late_releases if self.overrun is not None else never
+        slow_in_a_row = late_in_a_row = 0
         executed = 0
         k = 0
         try:
@@ -309,8 +357,16 @@ class ControlLoop:
                         fault = self._backend_fault(k, state)
                         break
                     t1 = now_ns()
-                    controller.update(k, state, tau_cmd)
-                    fault = safety.check(k, state, tau_cmd)
+                    late_in_a_row = late_in_a_row + 1 if lateness[k] >= period_ns else 0
+                    if slow_in_a_row >= slow_limit:  # tau_cmd keeps the last command
+                        fault = Fault.overrun(k, state.t, slow_in_a_row, whole[k - 1] / 1e9,
+                                              self.period, late=False)
+                    elif late_in_a_row >= late_limit:
+                        fault = Fault.overrun(k, state.t, late_in_a_row, lateness[k] / 1e9,
+                                              self.period, late=True)
+                    else:
+                        controller.update(k, state, tau_cmd)
+                        fault = safety.check(k, state, tau_cmd)
                     if fault is None:
                         np.copyto(tau_sent, tau_cmd)
                     else:  # same tick: the damping stop goes out instead
@@ -331,6 +387,7 @@ class ControlLoop:
                         on_tick(k, state)
                     compute[k] = t2 - t1
                     whole[k] = now_ns() - t0
+                    slow_in_a_row = slow_in_a_row + 1 if whole[k] >= period_ns else 0
                     k += 1
                     if fault is None and status is Status.ERROR:
                         fault = self._backend_fault(k - 1, state)
@@ -397,4 +454,4 @@ class ControlLoop:
 
 #: Faults after which the damping stop runs (the backend still works).
 _DAMPED_FAULTS = frozenset({"position", "velocity", "torque", "torque_rate", "non_finite",
-                            "interrupted"})
+                            "interrupted", "overrun"})

@@ -49,6 +49,8 @@ TORQUE_RATE = "torque_rate"
 NON_FINITE = "non_finite"
 #: The operator interrupted the run (Ctrl-C); handled like a limit violation.
 INTERRUPTED = "interrupted"
+#: The loop missed its deadline on consecutive ticks (see :data:`wamctl.loop.OVERRUN_LIMIT`).
+OVERRUN = "overrun"
 
 UNITS = {POSITION: "rad", VELOCITY: "rad/s", TORQUE: "N m", TORQUE_RATE: "N m/s"}
 
@@ -146,10 +148,11 @@ class Fault:
         0-based joint index (shown as J1..J7), None if no single joint.
     quantity : str
         ``"position"``, ``"velocity"``, ``"torque"``, ``"torque_rate"``,
-        ``"non_finite"``, ``"interrupted"`` (Ctrl-C) or a backend fault kind
-        (``"unstable"``, ...).
+        ``"non_finite"``, ``"interrupted"`` (Ctrl-C), ``"overrun"`` (the
+        loop ran late) or a backend fault kind (``"unstable"``, ...).
     value, limit : float
-        The offending value and the bound it broke (NaN when not applicable).
+        The offending value and the bound it broke (NaN when not applicable;
+        for ``"overrun"``: the lateness and the period [s]).
     message : str
         The full sentence (what :func:`str` returns).
     """
@@ -175,8 +178,11 @@ class Fault:
         unit = UNITS[quantity]
         label = quantity.replace("_", " ")
         relation = "is below" if value < limit else "exceeds"
-        message = (f"J{joint + 1} {label} {value:.3f} {unit} {relation} limit {limit:.3f} {unit} "
-                   f"at t={t:.3f} s (tick {tick})")
+        digits = 3  # more where 3 would print value and limit alike (a just-crossed limit)
+        while digits < 6 and f"{value:.{digits}f}" == f"{limit:.{digits}f}":
+            digits += 1
+        message = (f"J{joint + 1} {label} {value:.{digits}f} {unit} {relation} limit "
+                   f"{limit:.{digits}f} {unit} at t={t:.3f} s (tick {tick})")
         return cls(tick, t, joint, quantity, float(value), float(limit), message)
 
     @classmethod
@@ -188,6 +194,18 @@ class Fault:
     def interrupted(cls, tick: int, t: float) -> "Fault":
         message = f"interrupted by the operator at t={t:.3f} s (tick {tick}); the arm was stopped"
         return cls(tick, t, None, INTERRUPTED, math.nan, math.nan, message)
+
+    @classmethod
+    def overrun(cls, tick: int, t: float, consecutive: int, seconds: float, period: float,
+                *, late: bool) -> "Fault":
+        """``consecutive`` ticks in a row ran late: each took ``>= period`` (``late=False``;
+        the last took ``seconds``) or was released ``>= period`` late (``late=True``;
+        the last by ``seconds``). Value and limit are ``seconds`` and ``period`` [s]."""
+        how = ("released at least one period late" if late else "took longer than one period")
+        last = f"last {seconds * 1e3:.3f} ms {'late' if late else 'long'}"
+        message = (f"control loop overrun: {consecutive} consecutive ticks {how} ({last}, period "
+                   f"{period * 1e3:.3f} ms) at t={t:.3f} s (tick {tick}); the arm was stopped")
+        return cls(tick, t, None, OVERRUN, float(seconds), float(period), message)
 
     @classmethod
     def from_backend(cls, tick: int, t: float, kind: str, message: str,

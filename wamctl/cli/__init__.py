@@ -56,23 +56,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def report_error(err: BaseException) -> int:
+    """Print ``err`` for the operator (stderr) and return the command's exit code.
+
+    Raises ``err`` again if it is not one the command line handles (a bug).
+    """
+    if isinstance(err, ConfigError):
+        print(f"wamctl: error: {err}", file=sys.stderr)
+        return 2
+    if isinstance(err, SafetyFault):
+        print(f"wamctl: SAFETY STOP: {err}", file=sys.stderr)
+        return 1
+    if isinstance(err, WamError):
+        print(f"wamctl: error: {err}", file=sys.stderr)
+        return 1
+    if isinstance(err, KeyboardInterrupt):
+        print("wamctl: interrupted", file=sys.stderr)
+        return 130
+    raise err
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ConfigError as err:
-        print(f"wamctl: error: {err}", file=sys.stderr)
-        return 2
-    except SafetyFault as err:
-        print(f"wamctl: SAFETY STOP: {err}", file=sys.stderr)
-        return 1
-    except WamError as err:
-        print(f"wamctl: error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("wamctl: interrupted", file=sys.stderr)
-        return 130
+    except (WamError, KeyboardInterrupt) as err:
+        return report_error(err)
 
 
 if __name__ == "__main__":  # pragma: no cover
