@@ -12,8 +12,10 @@ For every injected fault the design promises (issue 6, DESIGN.md "Safety"):
    the backend is idled; after a backend fault nothing more is written and
    the backend is idled at once;
 4. *a clear error*: the message names the joint (when there is one), the
-   quantity, the value and the limit, the fault record ends with the faulty
-   tick, and the command line's exit code is non-zero;
+   quantity, the value and the limit (a backend fault: its kind), the fault
+   record ends with the faulty tick (a failed read: with the tick before,
+   the last one whose command went out), and the command line's exit code
+   is non-zero;
 5. *nothing lost*: the episode log holds every executed tick up to and
    including the faulty one, row for row equal to what the backend was
    read and sent.
@@ -112,7 +114,7 @@ def exit_code_and_message(result: LoopResult) -> tuple[int, str]:
 
 
 #: How each fault quantity is named in the operator's message.
-_LABELS = {"non_finite": "not finite", "overrun": "overrun", "unstable": "unstable"}
+_LABELS = {"non_finite": "not finite", "overrun": "control loop overrun"}
 
 
 def judge(name: str, expected: str, result: LoopResult, tap: BackendTap, injected: int,
@@ -158,7 +160,10 @@ def judge(name: str, expected: str, result: LoopResult, tap: BackendTap, injecte
     # 4. the error names what happened
     if joint is not None and fault.joint != joint:
         problems.append(f"fault names J{(fault.joint or -1) + 1}, injected on J{joint + 1}")
-    needles = [_LABELS.get(expected, expected.replace("_", " "))]
+    if expected in UNITS:
+        needles = [expected.replace("_", " ")]
+    else:   # a monitor fault by its words, a backend fault by its kind
+        needles = [_LABELS.get(expected, f"backend fault {expected!r}")]
     if fault.joint is not None:
         needles.append(f"J{fault.joint + 1}")
     if expected in UNITS and math.isfinite(fault.value) and math.isfinite(fault.limit):
@@ -170,17 +175,17 @@ def judge(name: str, expected: str, result: LoopResult, tap: BackendTap, injecte
     for needle in needles:
         if needle not in message:
             problems.append(f"message lacks {needle!r}: {message}")
+    # a backend that failed its read at tick f never got tick f's command: f rows
+    rows = f + 1 if damped else min(f + 1, n_writes)
     record = result.record
-    if len(record) == 0 or record.to_dict()["tick"][-1] != f:
-        problems.append("the fault record does not end with the faulty tick")
+    if len(record) == 0 or record.to_dict()["tick"][-1] != rows - 1:
+        problems.append(f"the fault record does not end with the last tick sent ({rows - 1})")
     if code == 0:
         problems.append("exit code 0 for a fault")
 
     # 5. nothing lost: log == what the backend saw, every tick up to the fault
     log = result.log
     data_lost = False
-    # a backend that failed its read at tick f never got tick f's command: f rows
-    rows = f + 1 if damped else min(f + 1, n_writes)
     if log is None or log.n != rows:
         data_lost = True
         problems.append(f"log has {None if log is None else log.n} rows, {rows} expected")

@@ -1,0 +1,207 @@
+"""Faults of the CAN link and the pendant, through the virtual WAM.
+
+Each row runs :class:`~wamctl.loop.ControlLoop` on the wall clock with the
+``can`` backend against ``drivers.can.VirtualWam`` (seven motor pucks and the
+safety puck, emulated in a thread) on python-can's in-process ``virtual`` bus,
+holds the arm with gravity compensation, and at tick ``INJECT_AT`` (between
+that tick's read and write) makes the emulator misbehave:
+
+====================  ==========================================  ===============
+row                   injection                                   expected fault
+====================  ==========================================  ===============
+``can_puck_silent``   puck 3 stops answering                      ``puck_silent``
+``can_late_replies``  puck 6 answers after the reply deadline     ``late_reply``
+``can_estop``         pendant E-stop (motor power cut)            ``estop``
+``can_shift_idle``    pendant Shift+Idle while active             ``idle``
+``can_bus_off``       the controller reports bus-off, then silence ``bus_off``
+``can_garbage``       500 random frames, error frames among them  ``error_frame``
+====================  ==========================================  ===============
+
+Ticks to detect are counted from the injection tick, although the earliest
+read that can see the fault is the next one. Shift-idle is only visible by
+polling the safety puck's MODE, which Barrett allows every 10 ms: the rig
+polls every ``ceil(10 ms / period)`` ticks (every tick at 100 Hz; at 500 Hz
+the bound is 5 ticks plus one). Besides the loop-level checks
+(:func:`~wamctl.campaign.outcome.judge`), every puck of the emulator must end
+with zero torque in IDLE mode.
+
+The driver is imported by name (``drivers.can``, as the backend registry
+does) so the core keeps no import of a driver; without it the rows are
+skipped with the reason.
+"""
+from __future__ import annotations
+
+import importlib
+import math
+import sys
+import time
+import uuid
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from ..clock import WallClock
+from ..controllers import Controller, GravityCompensation
+from ..dynamics import ArmDynamics
+from ..loop import ControlLoop, EpisodeLog
+from .inject import BackendTap, Injector
+from .outcome import FaultOutcome, judge
+
+#: The CAN rows run at 100 Hz with 4 ms reply deadlines: both ends are Python
+#: threads of one process on a shared machine, and the fault logic is counted
+#: in ticks, not milliseconds.
+CAN_PERIOD = 0.01
+REPLY_TIMEOUT = 0.004
+#: A late reply arrives after the deadline but before the next request [s].
+LATE_DELAY = 0.006
+#: Tick of the injection; ticks run in all.
+INJECT_AT = 30
+N_TICKS = 80
+#: Barrett's minimum gap between messages to the safety puck [s]: the MODE poll
+#: (which is how Shift-idle is seen) runs every ceil(gap / period) ticks.
+SAFETY_GAP = 0.010
+#: GIL switch interval while host and emulator share the interpreter [s].
+SWITCH_INTERVAL = 1e-4
+#: Start-up waits for the emulator (generous: a loaded host).
+RIG_OPTIONS = dict(zeroing="home", wake_time=0.02, probe_timeout=0.2, query_timeout=0.2,
+                   activate_timeout=2.0)
+
+
+def driver_available() -> str | None:
+    """``None`` if ``drivers.can`` and python-can import, else the reason."""
+    try:
+        importlib.import_module("drivers.can")
+    except ImportError as err:
+        return f"the CAN driver is not available here: {err}"
+    return None
+
+
+class Trigger(Injector):
+    """Calls ``action()`` once, at tick ``at``; the command is left alone."""
+
+    def __init__(self, inner: Controller, at: int, action: Callable[[], Any]) -> None:
+        super().__init__(inner, at)
+        self.action = action
+
+    def alter(self, tick: int, state, tau_out: np.ndarray) -> None:
+        if tick == self.at:
+            self.action()
+
+
+class CanRig:
+    """A virtual WAM and a ``CanBackend`` on one fresh ``virtual`` channel, activated.
+
+    Parameters
+    ----------
+    period : float
+        Control period [s].
+    **backend_options
+        Extra ``CanBackend`` options (e.g. ``safety_poll_ticks``).
+    """
+
+    def __init__(self, period: float = CAN_PERIOD, **backend_options: Any) -> None:
+        can = importlib.import_module("can")
+        driver = importlib.import_module("drivers.can")
+        channel = f"wamctl-faults-{uuid.uuid4().hex}"
+        self.buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
+        self.wam = driver.VirtualWam(self.buses[0], driver.HeldArm(period=period)).start()
+        options = {**RIG_OPTIONS, "reply_timeout": REPLY_TIMEOUT,
+                   "safety_poll_ticks": max(1, math.ceil(SAFETY_GAP / period - 1e-9)),
+                   **backend_options}
+        self.backend = driver.CanBackend(bus=self.buses[1], period=period,
+                                         notify=lambda sentence: None, **options)
+        try:
+            self.backend.open()
+            self.wam.press("activate")
+            self.backend.activate()
+        except BaseException:
+            self.close()
+            raise
+
+    def torques_stopped(self, timeout: float = 1.0) -> bool:
+        """Every emulated puck at zero torque in IDLE mode (waits up to ``timeout``)."""
+        deadline = time.monotonic() + timeout
+        while True:
+            pucks = self.wam.snapshot()["pucks"].values()
+            if all(puck["torque"] == 0 and puck["mode"] == "IDLE" for puck in pucks):
+                return True
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        try:
+            self.backend.close()
+        finally:
+            self.wam.stop()
+            for bus in self.buses:
+                bus.shutdown()
+
+
+def _run(name: str, expected: str, inject: Callable[[CanRig], Any], dynamics: ArmDynamics,
+         joint: int | None = None, **backend_options: Any) -> FaultOutcome:
+    reason = driver_available()
+    if reason is not None:
+        return FaultOutcome.skip(name, expected, reason)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL)
+    try:
+        rig = CanRig(**backend_options)
+        try:
+            loop = ControlLoop(rig.backend, dynamics, clock=WallClock(rig.backend.period))
+            controller = Trigger(GravityCompensation(dynamics), INJECT_AT, lambda: inject(rig))
+            tap = BackendTap(rig.backend)
+            try:
+                result = loop.run(controller, N_TICKS, log=EpisodeLog.allocate(N_TICKS))
+            finally:
+                tap.remove()
+            stopped_at_pucks = rig.torques_stopped()
+            emulator_error = rig.wam.error
+        finally:
+            rig.close()
+    finally:
+        sys.setswitchinterval(switch)
+    outcome = judge(name, expected, result, tap, INJECT_AT, dynamics, damped=False, joint=joint)
+    if not stopped_at_pucks:
+        outcome.stopped = False
+        outcome.problems = (outcome.problems or []) + ["a puck still holds torque or is not IDLE"]
+    if emulator_error is not None:
+        outcome.problems = (outcome.problems or []) + [f"the emulator died: {emulator_error!r}"]
+    return outcome
+
+
+def puck_silent(dynamics: ArmDynamics) -> FaultOutcome:
+    return _run("can_puck_silent", "puck_silent", lambda r: r.wam.silence(3), dynamics, joint=2)
+
+
+def late_replies(dynamics: ArmDynamics) -> FaultOutcome:
+    return _run("can_late_replies", "late_reply", lambda r: r.wam.delay_replies(6, LATE_DELAY),
+                dynamics, joint=5)
+
+
+def estop(dynamics: ArmDynamics) -> FaultOutcome:
+    return _run("can_estop", "estop", lambda r: r.wam.press("estop"), dynamics)
+
+
+def shift_idle(dynamics: ArmDynamics) -> FaultOutcome:
+    return _run("can_shift_idle", "idle", lambda r: r.wam.press("idle"), dynamics)
+
+
+def bus_off(dynamics: ArmDynamics) -> FaultOutcome:
+    return _run("can_bus_off", "bus_off", lambda r: r.wam.bus_off(), dynamics)
+
+
+def garbage_burst(dynamics: ArmDynamics) -> FaultOutcome:
+    return _run("can_garbage", "error_frame",
+                lambda r: r.wam.send_garbage(500, seed=6, error_frames=True), dynamics)
+
+
+#: The CAN rows, in table order.
+SCENARIOS: tuple[Callable[[ArmDynamics], FaultOutcome], ...] = (
+    puck_silent, late_replies, estop, shift_idle, bus_off, garbage_burst)
+
+
+def run_all(dynamics: ArmDynamics | None = None) -> list[FaultOutcome]:
+    dynamics = dynamics if dynamics is not None else ArmDynamics()
+    return [scenario(dynamics) for scenario in SCENARIOS]
