@@ -307,8 +307,8 @@ def prepare_move(loop: Any, q_goal: np.ndarray, *, limits: MoveLimits | None = N
     Nothing moves yet (the backend is only opened and read), so a caller can
     show the plan and ask for confirmation first. Parameters as :func:`move_to`.
     """
-    if not settle >= 0:
-        raise ConfigError("must be >= 0 s", field="settle", value=settle)
+    if not (math.isfinite(settle) and settle >= 0):
+        raise ConfigError("must be a finite number of seconds >= 0", field="settle", value=settle)
     goal = check_target(q_goal, loop.limits)
     backend = loop.backend
     backend.open()

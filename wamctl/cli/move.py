@@ -35,6 +35,17 @@ def speed_factor(text: str) -> float:
     return value
 
 
+def seconds_at_least_zero(text: str) -> float:
+    """``--settle``: a finite number of seconds >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (value >= 0 and value != float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0, got {text}")
+    return value
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "move", help="move the arm to a joint pose (jerk-limited, tracked, with safety)",
@@ -47,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--speed", type=speed_factor, default=1.0,
                         help="scale of the move limits in (0, 1]: velocity x s, acceleration x s^2, "
                              "jerk x s^3 (default 1)")
-    parser.add_argument("--settle", type=float, default=0.5,
+    parser.add_argument("--settle", type=seconds_at_least_zero, default=0.5,
                         help="keep holding the goal this long after the move [s] (default 0.5)")
     parser.add_argument("--yes", action="store_true",
                         help="do not ask for confirmation before moving a real arm")

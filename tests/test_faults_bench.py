@@ -1,0 +1,57 @@
+"""``wamctl bench faults``: one JSON object with the documented sections; bad input audit."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from wamctl.bench import faults as bench
+from wamctl.campaign import bad_input
+from wamctl.cli import main
+
+
+def test_bench_faults_prints_one_json_object_with_every_section(capsys):
+    code = main(["bench", "faults", "--quick", "--skip", "bad_input"])
+    out, err = capsys.readouterr()
+    report = json.loads(out)                 # exactly one JSON document on stdout
+    assert set(report) >= {"faults", "fuzz", "kill9", "network", "acceptance"}
+    names = [row["name"] for row in report["faults"]]
+    assert len(names) == len(set(names)) >= 13
+    for row in report["faults"]:
+        assert {"name", "detected", "ticks_to_detect", "data_lost", "message"} <= set(row)
+        if row["skipped"]:
+            assert row["detected"] is None and row["ticks_to_detect"] is None
+        else:
+            assert row["passed"], row
+    assert {"frames", "crashes"} <= set(report["fuzz"])
+    assert {"trials", "rollouts_lost"} <= set(report["kill9"])
+    assert report["network"]["non_loopback"] == []
+    # --quick cannot meet the 10^5 frames / 10 trials criteria, so it never claims them
+    assert report["acceptance"]["fuzz_frames_ge_1e5"] in (False, None)
+    assert code == (0 if all(v is not False for v in report["acceptance"].values()) else 1)
+    assert "injected faults" in err and "acceptance" in err
+
+
+def test_acceptance_fails_on_a_late_row_and_on_non_loopback_traffic():
+    row = {"name": "x", "passed": False, "data_lost": False, "skipped": None}
+    report = {"faults": [row], "network": {"non_loopback": [["connect", "10.0.0.1", 80]]}}
+    verdict = bench.acceptance(report, 0, 0)
+    assert verdict["every_fault_detected_within_2_ticks"] is False
+    assert verdict["network_loopback_only"] is False
+
+
+@pytest.mark.parametrize("case", bad_input.CASES, ids=lambda c: c.name)
+def test_bad_input_exits_2_names_the_value_and_writes_nothing(case):
+    result = bad_input.run_case(case)
+    if result.skipped:
+        pytest.skip(result.skipped)
+    assert result.passed, (result.problems, result.message)
+
+
+def test_the_bad_input_judge_notices_a_written_file_and_a_wrong_code(tmp_path):
+    """Cross-check: a 'bad input' that succeeds and writes is reported as such."""
+    case = bad_input.BadInputCase("not bad at all", ("status", "--json"), ("nothing",),
+                                  outputs=("status.json",))
+    result = bad_input.run_case(case)
+    assert not result.passed and result.exit_code == 0
+    assert any("exit code 0" in p for p in result.problems)

@@ -1,0 +1,225 @@
+"""Bad input at the command line: exit code 2, a message naming what is wrong, nothing written.
+
+Every case runs ``wamctl`` in-process (:func:`wamctl.cli.main`) in a fresh
+temporary working directory that holds only the case's input files, and
+checks
+
+* the exit code (2 for bad input; 1 where the input is well-formed but the
+  world does not answer, e.g. a CAN channel nobody is on);
+* that stderr contains every expected piece: the option or file, the field,
+  the value;
+* that nothing was written: the directory afterwards lists exactly the
+  input files, byte for byte, and no output path named on the command line
+  exists.
+
+Cases whose command is not installed here are reported as skipped.
+"""
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import importlib
+import io
+import tempfile
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Writes a case's input files into the directory it is given.
+Setup = Callable[[Path], None]
+
+
+@dataclass(frozen=True)
+class BadInputCase:
+    """One bad invocation.
+
+    Attributes
+    ----------
+    name : str
+    argv : tuple of str
+        Arguments after ``wamctl`` (paths relative to the case's directory).
+    expect : tuple of str
+        Pieces stderr must contain (case-sensitive).
+    exit_code : int
+        The code expected (2: bad input).
+    requires : str, optional
+        A module that must import for the case to run (the command's module).
+    setup : callable (Path) -> None, optional
+        Writes the input files.
+    outputs : tuple of str
+        Paths the command would write; none may exist afterwards.
+    """
+
+    name: str
+    argv: tuple[str, ...]
+    expect: tuple[str, ...]
+    exit_code: int = 2
+    requires: str | None = None
+    setup: Setup | None = None
+    outputs: tuple[str, ...] = ()
+
+
+@dataclass
+class BadInputResult:
+    name: str
+    argv: list[str]
+    exit_code: int | None
+    expected_exit_code: int
+    message: str
+    named: bool | None
+    nothing_written: bool | None
+    passed: bool | None
+    problems: list[str] = field(default_factory=list)
+    skipped: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def _snapshot(directory: Path) -> dict[str, str]:
+    return {str(path.relative_to(directory)): (hashlib.sha256(path.read_bytes()).hexdigest()
+                                               if path.is_file() else "dir")
+            for path in sorted(directory.rglob("*"))}
+
+
+def run_case(case: BadInputCase) -> BadInputResult:
+    """Run one case in a fresh directory and judge it."""
+    if case.requires is not None:
+        try:
+            importlib.import_module(case.requires)
+        except ImportError as err:
+            return BadInputResult(case.name, list(case.argv), None, case.exit_code, "", None, None,
+                                  None, skipped=f"{case.requires} is not available: {err}")
+    from ..cli import main
+
+    with tempfile.TemporaryDirectory(prefix="wamctl-badinput-") as tmp, contextlib.chdir(tmp):
+        root = Path(tmp)
+        if case.setup is not None:
+            case.setup(root)
+        before = _snapshot(root)
+        err, out = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
+            try:
+                code = main(list(case.argv))
+            except SystemExit as exit_:   # argparse: usage error
+                code = exit_.code if isinstance(exit_.code, int) else 2
+            except Exception as crash:    # noqa: BLE001 - a traceback is a failed case
+                code = None
+                print(f"uncaught {type(crash).__name__}: {crash}", file=err)
+        after = _snapshot(root)
+        leftovers = [path for path in case.outputs if (root / path).exists()]
+    message = err.getvalue().strip().splitlines()
+    text = "\n".join(message)
+    problems = []
+    if code != case.exit_code:
+        problems.append(f"exit code {code}, expected {case.exit_code}")
+    missing = [piece for piece in case.expect if piece not in text]
+    if missing:
+        problems.append(f"message lacks {missing}")
+    written = sorted(set(after) - set(before)) + sorted(
+        k for k in before if k in after and before[k] != after[k])
+    if written or leftovers:
+        problems.append(f"written: {written + leftovers}")
+    last = message[-1] if message else ""
+    return BadInputResult(case.name, list(case.argv), code, case.exit_code, last, not missing,
+                          not (written or leftovers), not problems, problems)
+
+
+# -- input files -------------------------------------------------------------------------------
+def _write(name: str, data: bytes) -> Setup:
+    return lambda root: (root / name).write_bytes(data)
+
+
+def _demo(name: str, **arrays: np.ndarray) -> Setup:
+    def setup(root: Path) -> None:
+        with open(root / name, "wb") as fh:
+            np.savez(fh, **arrays)
+    return setup
+
+
+def _good_demo_arrays(n: int = 200, period: float = 0.002) -> dict[str, np.ndarray]:
+    from .. import robot
+    t = np.arange(n) * period
+    q = robot.START + 0.1 * np.sin(2 * np.pi * t)[:, None] * np.ones(robot.N_JOINTS)
+    return {"t": t, "q": q}
+
+
+def _demo_with(name: str, **changes: np.ndarray) -> Setup:
+    arrays = _good_demo_arrays()
+    arrays.update(changes)
+    return _demo(name, **arrays)
+
+
+_nan_q = _good_demo_arrays()["q"].copy()
+_nan_q[57, 3] = np.nan
+
+BROKEN_MJCF = b"<mujoco><worldbody><body name='b'><joint name='j1'/></worldbody></mujoco>"
+
+ZEROS7 = ("0",) * 7
+
+CASES: tuple[BadInputCase, ...] = (
+    # -- wamctl move / status / bench loop: options ---------------------------------------
+    BadInputCase("move --to with 6 values", ("move", "--to", *ZEROS7[:6]),
+                 ("--to", "expected 7 arguments")),
+    BadInputCase("move --to out of range", ("move", "--to", "9", *ZEROS7[:6]),
+                 ("--to", "J1", "9.0")),
+    BadInputCase("move --to NaN", ("move", "--to", "0", "0", "nan", *ZEROS7[:4]),
+                 ("--to", "J3", "nan")),
+    BadInputCase("move --speed 0", ("move", "home", "--speed", "0"), ("--speed", "0")),
+    BadInputCase("move --speed 2", ("move", "home", "--speed", "2"), ("--speed", "2")),
+    BadInputCase("move --settle -1", ("move", "home", "--settle", "-1"), ("--settle", "-1")),
+    BadInputCase("move --period 1", ("move", "home", "--period", "1"), ("--period", "1")),
+    BadInputCase("status --period 0", ("status", "--period", "0"), ("--period", "0")),
+    BadInputCase("bench loop --seconds -1", ("bench", "loop", "--seconds", "-1"),
+                 ("--seconds", "-1")),
+    # -- CAN channel -----------------------------------------------------------------------
+    BadInputCase("can: no such socketcan channel",
+                 ("status", "--backend", "can", "--interface", "socketcan", "--channel", "nosuch0"),
+                 ("nosuch0",), requires="drivers.can"),
+    BadInputCase("can: unknown interface",
+                 ("status", "--backend", "can", "--interface", "nosuchbus", "--channel", "x"),
+                 ("nosuchbus",), requires="drivers.can"),
+    BadInputCase("can: virtual channel with no emulator",
+                 ("status", "--backend", "can", "--interface", "virtual", "--channel",
+                  "wamctl-nobody-here"),
+                 ("wamctl-nobody-here",), exit_code=1, requires="drivers.can"),
+    # -- wamctl learn ballcup: options, demonstrations, run directories --------------------
+    BadInputCase("learn --rollouts 0", ("learn", "ballcup", "--rollouts", "0", "--run-dir", "run"),
+                 ("--rollouts", "0"), requires="wamctl.cli.learn", outputs=("run",)),
+    BadInputCase("learn --demo missing", ("learn", "ballcup", "--demo", "missing.npz",
+                                          "--run-dir", "run"),
+                 ("missing.npz",), requires="wamctl.cli.learn", outputs=("run",)),
+    BadInputCase("learn --demo not an npz", ("learn", "ballcup", "--demo", "demo.npz",
+                                             "--run-dir", "run"),
+                 ("demo.npz",), requires="wamctl.cli.learn", outputs=("run",),
+                 setup=_write("demo.npz", b"this is not a numpy archive\n")),
+    BadInputCase("learn --demo is an MJCF model", ("learn", "ballcup", "--demo", "arm.xml",
+                                                   "--run-dir", "run"),
+                 ("arm.xml",), requires="wamctl.cli.learn", outputs=("run",),
+                 setup=_write("arm.xml", BROKEN_MJCF)),
+    BadInputCase("learn --demo q of 6 joints", ("learn", "ballcup", "--demo", "demo.npz",
+                                                "--run-dir", "run"),
+                 ("demo.npz", "q"), requires="wamctl.cli.learn", outputs=("run",),
+                 setup=_demo_with("demo.npz", q=np.zeros((200, 6)))),
+    BadInputCase("learn --demo with NaN", ("learn", "ballcup", "--demo", "demo.npz",
+                                           "--run-dir", "run"),
+                 ("demo.npz", "q", "nan"), requires="wamctl.cli.learn", outputs=("run",),
+                 setup=_demo_with("demo.npz", q=_nan_q)),
+    BadInputCase("learn --demo without q", ("learn", "ballcup", "--demo", "demo.npz",
+                                            "--run-dir", "run"),
+                 ("demo.npz", "q"), requires="wamctl.cli.learn", outputs=("run",),
+                 setup=_demo("demo.npz", t=np.arange(10) * 0.002)),
+    BadInputCase("learn --resume of no run", ("learn", "ballcup", "--resume", "nothing"),
+                 ("nothing",), requires="wamctl.cli.learn", outputs=("nothing",)),
+    BadInputCase("learn --resume of a damaged config", ("learn", "ballcup", "--resume", "run"),
+                 ("config",), requires="wamctl.cli.learn",
+                 setup=lambda root: ((root / "run").mkdir(),
+                                     (root / "run" / "config.json").write_text("{not json"))),
+)
+
+
+def run_all() -> list[BadInputResult]:
+    return [run_case(case) for case in CASES]
