@@ -19,7 +19,9 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import importlib
+import importlib.util
 import io
+import json
 import tempfile
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -90,6 +92,7 @@ def run_case(case: BadInputCase) -> BadInputResult:
     if case.requires is not None:
         try:
             importlib.import_module(case.requires)
+            importlib.import_module("wamctl.cli.learn") if "learn" in case.argv[:1] else None
         except ImportError as err:
             return BadInputResult(case.name, list(case.argv), None, case.exit_code, "", None, None,
                                   None, skipped=f"{case.requires} is not available: {err}")
@@ -133,32 +136,54 @@ def _write(name: str, data: bytes) -> Setup:
     return lambda root: (root / name).write_bytes(data)
 
 
-def _demo(name: str, **arrays: np.ndarray) -> Setup:
+def _shipped_demo() -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Arrays and metadata of the built-in Ball-in-a-Cup demonstration (``tasks/ballcup/demo.npz``)."""
+    spec = importlib.util.find_spec("tasks.ballcup")
+    path = Path(spec.origin).parent / "demo.npz"
+    with np.load(path, allow_pickle=False) as archive:
+        arrays = {name: archive[name] for name in archive.files if name != "meta"}
+        meta = json.loads(str(archive["meta"]))
+    return arrays, meta
+
+
+def _demo_variant(name: str, mutate: Callable[[dict[str, np.ndarray], dict[str, Any]], None]) -> Setup:
+    """The built-in demonstration with one thing broken by ``mutate(arrays, meta)``."""
     def setup(root: Path) -> None:
+        arrays, meta = _shipped_demo()
+        mutate(arrays, meta)
         with open(root / name, "wb") as fh:
-            np.savez(fh, **arrays)
+            np.savez(fh, meta=np.array(json.dumps(meta)), **arrays)
     return setup
 
 
-def _good_demo_arrays(n: int = 200, period: float = 0.002) -> dict[str, np.ndarray]:
-    from .. import robot
-    t = np.arange(n) * period
-    q = robot.START + 0.1 * np.sin(2 * np.pi * t)[:, None] * np.ones(robot.N_JOINTS)
-    return {"t": t, "q": q}
+def _q_six_joints(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    arrays["q"] = arrays["q"][:, :6]
 
 
-def _demo_with(name: str, **changes: np.ndarray) -> Setup:
-    arrays = _good_demo_arrays()
-    arrays.update(changes)
-    return _demo(name, **arrays)
+def _q_nan(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    arrays["q"] = arrays["q"].copy()
+    arrays["q"][len(arrays["q"]) // 2, 3] = np.nan
 
 
-_nan_q = _good_demo_arrays()["q"].copy()
-_nan_q[57, 3] = np.nan
+def _weights_nan(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    meta["dmp"]["weights"][2][5] = float("nan")      # json.dumps writes the NaN token
+
+
+def _dmp_six_joints(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    dmp = meta["dmp"]
+    dmp["n_dims"] = 6
+    for key in ("y0", "goal", "weights", "amplitude"):
+        dmp[key] = dmp[key][:6]
+
+
+def _no_q(arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:
+    del arrays["q"]
+
 
 BROKEN_MJCF = b"<mujoco><worldbody><body name='b'><joint name='j1'/></worldbody></mujoco>"
 
 ZEROS7 = ("0",) * 7
+_LEARN_DEMO = ("learn", "ballcup", "--rollouts", "1", "--demo", "demo.npz", "--run-dir", "run")
 
 CASES: tuple[BadInputCase, ...] = (
     # -- wamctl move / status / bench loop: options ---------------------------------------
@@ -200,18 +225,19 @@ CASES: tuple[BadInputCase, ...] = (
                                                    "--run-dir", "run"),
                  ("arm.xml",), requires="wamctl.cli.learn", outputs=("run",),
                  setup=_write("arm.xml", BROKEN_MJCF)),
-    BadInputCase("learn --demo q of 6 joints", ("learn", "ballcup", "--demo", "demo.npz",
-                                                "--run-dir", "run"),
-                 ("demo.npz", "q"), requires="wamctl.cli.learn", outputs=("run",),
-                 setup=_demo_with("demo.npz", q=np.zeros((200, 6)))),
-    BadInputCase("learn --demo with NaN", ("learn", "ballcup", "--demo", "demo.npz",
-                                           "--run-dir", "run"),
-                 ("demo.npz", "q", "nan"), requires="wamctl.cli.learn", outputs=("run",),
-                 setup=_demo_with("demo.npz", q=_nan_q)),
-    BadInputCase("learn --demo without q", ("learn", "ballcup", "--demo", "demo.npz",
-                                            "--run-dir", "run"),
-                 ("demo.npz", "q"), requires="wamctl.cli.learn", outputs=("run",),
-                 setup=_demo("demo.npz", t=np.arange(10) * 0.002)),
+    BadInputCase("learn --demo q of 6 joints", _LEARN_DEMO, ("demo.npz", "q"),
+                 requires="tasks.ballcup", outputs=("run",),
+                 setup=_demo_variant("demo.npz", _q_six_joints)),
+    BadInputCase("learn --demo q with NaN", _LEARN_DEMO, ("demo.npz", "q", "nan"),
+                 requires="tasks.ballcup", outputs=("run",), setup=_demo_variant("demo.npz", _q_nan)),
+    BadInputCase("learn --demo without q", _LEARN_DEMO, ("demo.npz", "q"),
+                 requires="tasks.ballcup", outputs=("run",), setup=_demo_variant("demo.npz", _no_q)),
+    BadInputCase("learn --demo DMP weight NaN", _LEARN_DEMO, ("demo.npz", "weights", "nan"),
+                 requires="tasks.ballcup", outputs=("run",),
+                 setup=_demo_variant("demo.npz", _weights_nan)),
+    BadInputCase("learn --demo DMP of 6 joints", _LEARN_DEMO, ("demo.npz", "n_dims", "6"),
+                 requires="tasks.ballcup", outputs=("run",),
+                 setup=_demo_variant("demo.npz", _dmp_six_joints)),
     BadInputCase("learn --resume of no run", ("learn", "ballcup", "--resume", "nothing"),
                  ("nothing",), requires="wamctl.cli.learn", outputs=("nothing",)),
     BadInputCase("learn --resume of a damaged config", ("learn", "ballcup", "--resume", "run"),

@@ -1,20 +1,92 @@
-"""kill -9 during ``wamctl learn ballcup``, then ``--resume``: nothing completed is lost.
+"""Data safety of ``wamctl learn ballcup``: kill -9, a full disk, a damaged record.
 
-Written against the run store and the ``learn`` command; until they exist
-here, :func:`run` reports the section as skipped.
+kill -9 (:func:`run`)
+    One uninterrupted run of ``R`` rollouts is the reference. Then, per
+    trial, the same command (same seed) runs in a subprocess and gets SIGKILL
+    after a seeded random delay drawn uniformly over the reference's wall
+    time; the records on disk are hashed, the run is continued with
+    ``--resume``, and the trial checks that
+
+    * every record that existed at the kill is still there, byte-identical;
+    * the resumed run ends with exactly ``R`` records, no temporary files
+      and a ``summary.json`` of ``R`` rollouts;
+    * its returns equal the reference's, rollout for rollout (the strongest
+      check: the resumed learner made the same decisions).
+
+    A kill that lands before ``config.json`` exists leaves nothing to resume;
+    the trial then checks that no run directory was half-created and starts
+    the command afresh.
+
+disk full (:func:`disk_full`)
+    The learner runs in a subprocess whose ``os.fsync`` fails with ENOSPC
+    from the ``n``-th call on (the store fsyncs every file before it is
+    renamed into place, which is where a full disk surfaces on delayed
+    allocation file systems). Expected: a non-zero exit, a message saying
+    the disk is full, no torn or temporary file left, and ``--resume``
+    (disk freed) completes with the records written before unchanged.
+
+damaged record (:func:`damaged_record`)
+    A byte of a finished run's record is flipped: ``--resume`` must exit 2
+    naming the file and change nothing in the directory.
+
+``rollouts_lost`` counts completed rollouts missing or changed afterwards,
+over all trials.
 """
 from __future__ import annotations
 
+import hashlib
 import importlib.util
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
+
+import numpy as np
+
+#: Rollouts per kill -9 trial (each ~0.4 s in the simulation).
+ROLLOUTS = 4
+#: The fsync call from which the disk is "full": config.json takes 3 (file,
+#: directory, parent), each rollout about 6 (record, summary, learner state
+#: and their directories), so this lands in rollout 3.
+DISK_FULL_AT_FSYNC = 16
+#: Per-command timeout [s].
+COMMAND_TIMEOUT = 300.0
+
+
+@dataclass
+class Trial:
+    """One kill -9 trial."""
+
+    kill_after_s: float
+    records_at_kill: int
+    config_at_kill: bool
+    resumed_exit: int | None
+    records_after: int
+    lost: int
+    changed: int
+    returns_equal_reference: bool
+    problems: list[str] = field(default_factory=list)
 
 
 @dataclass
 class Kill9Report:
+    """What ``bench faults`` reports under ``kill9``."""
+
     trials: int = 0
     rollouts_lost: int | None = None
+    records_changed: int | None = None
+    resumed_equal_uninterrupted: int | None = None
     ok: bool = False
+    rollouts_per_trial: int = ROLLOUTS
+    reference_seconds: float | None = None
+    disk_full: dict[str, Any] | None = None
+    damaged_record: dict[str, Any] | None = None
     skipped: str | None = None
     details: list[dict[str, Any]] = field(default_factory=list)
 
@@ -22,7 +94,197 @@ class Kill9Report:
         return asdict(self)
 
 
-def run(trials: int = 10, seed: int = 0) -> Kill9Report:
+def learn_available() -> str | None:
     if importlib.util.find_spec("wamctl.cli.learn") is None:
-        return Kill9Report(skipped="`wamctl learn` is not installed here (wamctl.cli.learn)")
-    raise NotImplementedError
+        return "`wamctl learn` is not installed here (wamctl.cli.learn)"
+    return None
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[2])   # this checkout, importable as-is
+    env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+    env.setdefault("MUJOCO_GL", "egl")
+    return env
+
+
+def learn_command(run_dir: Path, rollouts: int, seed: int, resume: bool = False) -> list[str]:
+    base = [sys.executable, "-m", "wamctl", "learn", "ballcup", "--rollouts", str(rollouts)]
+    return base + (["--resume", str(run_dir)] if resume else ["--seed", str(seed), "--run-dir", str(run_dir)])
+
+
+def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True,
+                          timeout=COMMAND_TIMEOUT)
+
+
+def record_hashes(run_dir: Path) -> dict[str, str]:
+    """sha256 of every complete record (``rollouts/NNNNN.npz``)."""
+    directory = run_dir / "rollouts"
+    if not directory.is_dir():
+        return {}
+    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(directory.glob("[0-9]*.npz"))}
+
+
+def temporary_files(run_dir: Path) -> list[str]:
+    return sorted(str(p.relative_to(run_dir)) for p in run_dir.rglob(".tmp-*"))
+
+
+def summary_returns(run_dir: Path) -> list[float] | None:
+    try:
+        return list(json.loads((run_dir / "summary.json").read_text())["returns"])
+    except (OSError, ValueError, KeyError):
+        return None
+
+
+def _reference(root: Path, rollouts: int, seed: int) -> tuple[list[float], float]:
+    run_dir = root / "reference"
+    start = time.monotonic()
+    done = _run(learn_command(run_dir, rollouts, seed), root)
+    seconds = time.monotonic() - start
+    if done.returncode != 0:
+        raise RuntimeError(f"the reference run failed ({done.returncode}): {done.stderr[-2000:]}")
+    returns = summary_returns(run_dir)
+    if returns is None or len(returns) != rollouts:
+        raise RuntimeError(f"the reference run has no summary of {rollouts} rollouts")
+    return returns, seconds
+
+
+def _trial(root: Path, index: int, delay: float, rollouts: int, seed: int,
+           reference: list[float]) -> Trial:
+    run_dir = root / f"trial-{index:02d}"
+    proc = subprocess.Popen(learn_command(run_dir, rollouts, seed), cwd=root, env=_env(),
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    time.sleep(delay)
+    proc.send_signal(signal.SIGKILL)   # the process we started, by its id
+    proc.wait(timeout=COMMAND_TIMEOUT)
+    before = record_hashes(run_dir)
+    has_config = (run_dir / "config.json").is_file()
+    problems: list[str] = []
+    if has_config:
+        done = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
+    else:
+        if run_dir.exists() and any(p.is_file() for p in run_dir.rglob("*")):
+            problems.append(f"files without config.json: {sorted(map(str, run_dir.rglob('*')))}")
+        if run_dir.exists():   # an empty skeleton (mkdir before the config): nothing to resume
+            for path in sorted(run_dir.rglob("*"), reverse=True):
+                path.rmdir()
+            run_dir.rmdir()
+        done = _run(learn_command(run_dir, rollouts, seed), root)
+    after = record_hashes(run_dir)
+    lost = sum(1 for name in before if name not in after)
+    changed = sum(1 for name, digest in before.items() if name in after and after[name] != digest)
+    if done.returncode != 0:
+        problems.append(f"resume exited {done.returncode}: {done.stderr.strip()[-500:]}")
+    if len(after) != rollouts:
+        problems.append(f"{len(after)} records after resume, {rollouts} expected")
+    leftovers = temporary_files(run_dir)
+    if leftovers:
+        problems.append(f"temporary files left: {leftovers}")
+    returns = summary_returns(run_dir)
+    equal = returns == reference
+    if not equal:
+        problems.append(f"returns {returns} differ from the uninterrupted run's {reference}")
+    return Trial(round(delay, 3), len(before), has_config, done.returncode, len(after),
+                 lost + max(0, rollouts - len(after)) if not lost else lost, changed, equal, problems)
+
+
+def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
+        workdir: str | os.PathLike[str] | None = None) -> Kill9Report:
+    """The kill -9 trials, the disk-full and the damaged-record checks."""
+    reason = learn_available()
+    if reason is not None:
+        return Kill9Report(skipped=reason)
+    rng = np.random.default_rng(seed)
+    with tempfile.TemporaryDirectory(prefix="wamctl-kill9-", dir=workdir) as tmp:
+        root = Path(tmp)
+        reference, seconds = _reference(root, rollouts, seed)
+        report = Kill9Report(reference_seconds=round(seconds, 2), rollouts_per_trial=rollouts)
+        results = [_trial(root, i, float(rng.uniform(0.05, 1.0) * seconds), rollouts, seed, reference)
+                   for i in range(trials)]
+        report.disk_full = disk_full(root, rollouts, seed)
+        report.damaged_record = damaged_record(root / "reference", root)
+    report.trials = len(results)
+    report.rollouts_lost = sum(t.lost for t in results)
+    report.records_changed = sum(t.changed for t in results)
+    report.resumed_equal_uninterrupted = sum(t.returns_equal_reference for t in results)
+    report.details = [asdict(t) for t in results]
+    report.ok = (report.rollouts_lost == 0 and report.records_changed == 0
+                 and all(not t.problems for t in results)
+                 and bool(report.disk_full and report.disk_full["ok"])
+                 and bool(report.damaged_record and report.damaged_record["ok"]))
+    return report
+
+
+#: Runs ``wamctl`` with ``os.fsync`` failing (ENOSPC) from call number ``n`` on.
+_ENOSPC_RUNNER = """
+import errno, os, sys
+calls, fail_from, real = [0], int(sys.argv[1]), os.fsync
+def fsync(fd):
+    calls[0] += 1
+    if calls[0] >= fail_from:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+    return real(fd)
+os.fsync = fsync
+from wamctl.cli import main
+sys.exit(main(sys.argv[2:]))
+"""
+
+
+def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_AT_FSYNC) -> dict[str, Any]:
+    """The disk fills up during a run; see the module docstring."""
+    run_dir = root / "disk-full"
+    cmd = [sys.executable, "-c", _ENOSPC_RUNNER, str(fail_from), *learn_command(run_dir, rollouts, seed)[3:]]
+    done = _run(cmd, root)
+    message = done.stderr.strip().splitlines()[-1] if done.stderr.strip() else ""
+    before = record_hashes(run_dir)
+    problems = []
+    if done.returncode == 0:
+        problems.append("exit code 0 on a full disk")
+    if "No space left on device" not in done.stderr and "disk" not in message.lower():
+        problems.append(f"the message does not say the disk is full: {message!r}")
+    if "Traceback" in done.stderr:
+        problems.append("a traceback instead of a message")
+    if run_dir.exists() and temporary_files(run_dir):
+        problems.append(f"temporary files left: {temporary_files(run_dir)}")
+    for name in before:
+        try:
+            with np.load(run_dir / "rollouts" / name) as archive:
+                archive.files  # noqa: B018 - reading the directory is the check
+        except Exception as err:  # noqa: BLE001 - any failure to read is a torn record
+            problems.append(f"{name} is not a complete record: {err}")
+    resumed = None
+    if (run_dir / "config.json").is_file():
+        again = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
+        resumed = again.returncode
+        after = record_hashes(run_dir)
+        if again.returncode != 0 or len(after) != rollouts:
+            problems.append(f"resume after freeing the disk: exit {again.returncode}, "
+                            f"{len(after)} records")
+        if any(after.get(name) != digest for name, digest in before.items()):
+            problems.append("a record written before the disk filled changed")
+    return {"exit_code": done.returncode, "message": message, "records_before": len(before),
+            "resume_exit": resumed, "ok": not problems, "problems": problems}
+
+
+def damaged_record(run_dir: Path, root: Path) -> dict[str, Any]:
+    """Flip a byte in the middle of record 2 of a finished run, then ``--resume`` it."""
+    victim = run_dir / "rollouts" / "00002.npz"
+    data = bytearray(victim.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    snapshot = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+    rollouts = len(record_hashes(run_dir)) + 1
+    done = _run(learn_command(run_dir, rollouts, 0, resume=True), root)
+    after = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
+    message = done.stderr.strip().splitlines()[-1] if done.stderr.strip() else ""
+    problems = []
+    if done.returncode != 2:
+        problems.append(f"exit code {done.returncode}, expected 2")
+    if "00002.npz" not in message:
+        problems.append(f"the message does not name the record: {message!r}")
+    if after != snapshot:
+        problems.append("the run directory changed")
+    return {"exit_code": done.returncode, "message": message, "ok": not problems,
+            "problems": problems}

@@ -5,8 +5,9 @@ Each sub-command lives in its own module under :mod:`wamctl.cli` (or
 the module's ``register`` adds a parser whose ``func`` default is called with
 the parsed arguments and returns the exit code.
 
-Exit codes: 0 success, 1 a run failed (safety fault, backend error), 2 bad
-input (the message names the file, field and value), 130 interrupted.
+Exit codes: 0 success, 1 a run failed (safety fault, backend error, an
+operating-system error such as a full disk), 2 bad input (the message names
+the file, field and value), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -73,6 +74,10 @@ def report_error(err: BaseException) -> int:
     if isinstance(err, KeyboardInterrupt):
         print("wamctl: interrupted", file=sys.stderr)
         return 130
+    if isinstance(err, OSError):  # the disk is full, a device vanished: say so, no traceback
+        where = f" ({err.filename})" if err.filename else ""
+        print(f"wamctl: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 1
     raise err
 
 
@@ -81,7 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (WamError, KeyboardInterrupt) as err:
+    except (WamError, KeyboardInterrupt, OSError) as err:
         return report_error(err)
 
 
