@@ -51,6 +51,8 @@ import numpy as np
 
 #: Rollouts per kill -9 trial (each ~0.4 s in the simulation).
 ROLLOUTS = 4
+#: Kill moments are drawn uniformly from this fraction of the reference's wall time to its end.
+KILL_FROM = 0.3
 #: The fsync call from which the disk is "full": config.json takes 3 (file,
 #: directory, parent), each rollout about 6 (record, summary, learner state
 #: and their directories), so this lands in rollout 3.
@@ -64,6 +66,7 @@ class Trial:
     """One kill -9 trial."""
 
     kill_after_s: float
+    finished_before_kill: bool
     records_at_kill: int
     config_at_kill: bool
     resumed_exit: int | None
@@ -159,6 +162,7 @@ def _trial(root: Path, index: int, delay: float, rollouts: int, seed: int,
     time.sleep(delay)
     proc.send_signal(signal.SIGKILL)   # the process we started, by its id
     proc.wait(timeout=COMMAND_TIMEOUT)
+    finished_first = proc.returncode == 0   # the run ended before the signal
     before = record_hashes(run_dir)
     has_config = (run_dir / "config.json").is_file()
     problems: list[str] = []
@@ -186,8 +190,8 @@ def _trial(root: Path, index: int, delay: float, rollouts: int, seed: int,
     equal = returns == reference
     if not equal:
         problems.append(f"returns {returns} differ from the uninterrupted run's {reference}")
-    return Trial(round(delay, 3), len(before), has_config, done.returncode, len(after),
-                 lost + max(0, rollouts - len(after)) if not lost else lost, changed, equal, problems)
+    return Trial(round(delay, 3), finished_first, len(before), has_config, done.returncode, len(after), lost,
+                 changed, equal, problems)
 
 
 def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
@@ -201,8 +205,9 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
         root = Path(tmp)
         reference, seconds = _reference(root, rollouts, seed)
         report = Kill9Report(reference_seconds=round(seconds, 2), rollouts_per_trial=rollouts)
-        results = [_trial(root, i, float(rng.uniform(0.05, 1.0) * seconds), rollouts, seed, reference)
-                   for i in range(trials)]
+        # the first ~third of the reference's wall time is interpreter start-up
+        results = [_trial(root, i, float(rng.uniform(KILL_FROM, 1.0) * seconds), rollouts, seed,
+                          reference) for i in range(trials)]
         report.disk_full = disk_full(root, rollouts, seed)
         report.damaged_record = damaged_record(root / "reference", root)
     report.trials = len(results)
