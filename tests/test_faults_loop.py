@@ -74,6 +74,21 @@ def test_three_late_releases_in_a_row_stop_the_arm_two_do_not():
     assert result.ok and result.stats.skipped_periods >= 16
 
 
+def test_slow_ticks_on_the_lockstep_clock_are_no_overrun():
+    """Simulated time waits for a slow tick: a loaded host must not fault a lockstep run."""
+    import time
+
+    class Slow(GravityCompensation):
+        def update(self, tick, state, tau_out):
+            super().update(tick, state, tau_out)
+            if 5 <= tick < 9:
+                time.sleep(2.5 * PERIOD)
+
+    arm = FakeArm(dynamics=DYN)
+    arm.open()
+    assert ControlLoop(arm, DYN).run(Slow(DYN), 12).ok
+
+
 def test_without_a_policy_overruns_are_only_counted():
     result, _ = _fake_run(60, lambda k: 5_000_000 if 10 <= k < 30 else 300_000, policy=None)
     assert result.ok and result.stats.overruns >= 19

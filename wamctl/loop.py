@@ -48,7 +48,8 @@ arm. Two signs, each counted over consecutive ticks:
   machine, now and then two in a row); ``late_releases = 3`` in a row is not.
 
 On the tick that completes a burst the controller is not called and the
-damping stop goes out instead. The lockstep clock is never late.
+damping stop goes out instead. The policy applies to the wall clock only: on
+the lockstep clock simulated time waits for a slow tick, nothing is late.
 
 Ticks are *executed* ticks: ``tick`` counts the controller calls, so a
 reference indexed by tick lags the wall clock by the periods skipped after an
@@ -340,9 +341,12 @@ class ControlLoop:
         gc.disable()  # a gen-1 collection is ~1 ms: never inside a tick
         now_ns = clock.now_ns
         period_ns = round(self.period * 1e9)
+        # only wall time can run late: a lockstep tick that takes long (a loaded
+        # host) delays nothing, simulated time waits for it
+        policy = self.overrun if clock.realtime else None
         never = n_ticks + 1
-        slow_limit = self.overrun.slow_ticks if self.overrun is not None else never
-        late_limit = self.overrun.late_releases if self.overrun is not None else never
+        slow_limit = policy.slow_ticks if policy is not None else never
+        late_limit = policy.late_releases if policy is not None else never
         slow_in_a_row = late_in_a_row = 0
         executed = 0
         k = 0

@@ -148,7 +148,11 @@ def acceptance(report: dict[str, Any], frames: int, trials: int) -> dict[str, bo
     if kill is not None:
         ran = kill.get("rollouts_lost") is not None
         out["kill9_trials_ge_10"] = (kill["trials"] >= MIN_KILL9_TRIALS) if ran else None
-        out["kill9_no_rollout_lost"] = (kill["rollouts_lost"] == 0 and kill.get("ok", False)) if ran else None
+        out["kill9_no_rollout_lost"] = (kill["rollouts_lost"] == 0 and kill["records_changed"] == 0
+                                        and all(not t["problems"] for t in kill["details"])) if ran else None
+        out["disk_full_damaged_record_fault_recorded"] = (
+            all(bool(kill.get(k) and kill[k]["ok"])
+                for k in ("disk_full", "damaged_record", "fault_during_learning")) if ran else None)
     cases = [c for c in report.get("bad_input", []) if not c.get("skipped")]
     if "bad_input" in report:
         out["bad_input_exit_2_named_nothing_written"] = bool(cases) and all(c["passed"] for c in cases)
@@ -183,7 +187,15 @@ def _tables(console: Console, report: dict[str, Any]) -> None:
     kill = report.get("kill9")
     if kill:
         console.print(f"kill -9: {kill['trials']} trials, rollouts lost {kill['rollouts_lost']}"
-                      + (f" ({kill['skipped']})" if kill.get("skipped") else ""), markup=False)
+                      + (f" ({kill['skipped']})" if kill.get("skipped") else
+                         f", records changed {kill['records_changed']}, resumed = uninterrupted "
+                         f"{kill['resumed_equal_uninterrupted']}/{kill['trials']}"), markup=False)
+        for key in ("disk_full", "fault_during_learning", "damaged_record"):
+            part = kill.get(key)
+            if part:
+                console.print(f"  {key}: {'ok' if part['ok'] else 'FAILED'} (exit {part['exit_code']}: "
+                              f"{part.get('message') or part.get('fault')})"
+                              + (f" {part['problems']}" if part["problems"] else ""), markup=False)
     if report.get("bad_input"):
         table = Table(title="bad input")
         for col in ("case", "exit", "named", "nothing written"):

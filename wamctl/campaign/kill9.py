@@ -25,6 +25,14 @@ disk full (:func:`disk_full`)
     the disk is full, no torn or temporary file left, and ``--resume``
     (disk freed) completes with the records written before unchanged.
 
+a fault mid-rollout (:func:`fault_during_learning`)
+    In a subprocess, the controller of rollout 2's movement is wrapped to
+    command NaN at tick 100 (:class:`~wamctl.campaign.inject.NonFinite`). The
+    loop stops the arm; the run must go on (a failed rollout is recorded,
+    with zero reward, and never used as data) and its record must carry the
+    fault, the fault record ending with the faulty tick, and the log of every
+    tick up to it.
+
 damaged record (:func:`damaged_record`)
     A byte of a finished run's record is flipped: ``--resume`` must exit 2
     naming the file and change nothing in the directory.
@@ -89,6 +97,7 @@ class Kill9Report:
     rollouts_per_trial: int = ROLLOUTS
     reference_seconds: float | None = None
     disk_full: dict[str, Any] | None = None
+    fault_during_learning: dict[str, Any] | None = None
     damaged_record: dict[str, Any] | None = None
     skipped: str | None = None
     details: list[dict[str, Any]] = field(default_factory=list)
@@ -209,6 +218,7 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
         results = [_trial(root, i, float(rng.uniform(KILL_FROM, 1.0) * seconds), rollouts, seed,
                           reference) for i in range(trials)]
         report.disk_full = disk_full(root, rollouts, seed)
+        report.fault_during_learning = fault_during_learning(root, seed)
         report.damaged_record = damaged_record(root / "reference", root)
     report.trials = len(results)
     report.rollouts_lost = sum(t.lost for t in results)
@@ -218,6 +228,7 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
     report.ok = (report.rollouts_lost == 0 and report.records_changed == 0
                  and all(not t.problems for t in results)
                  and bool(report.disk_full and report.disk_full["ok"])
+                 and bool(report.fault_during_learning and report.fault_during_learning["ok"])
                  and bool(report.damaged_record and report.damaged_record["ok"]))
     return report
 
@@ -271,6 +282,69 @@ def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_A
             problems.append("a record written before the disk filled changed")
     return {"exit_code": done.returncode, "message": message, "records_before": len(before),
             "resume_exit": resumed, "ok": not problems, "problems": problems}
+
+
+#: Runs ``wamctl`` with NaN injected into the movement of rollout ``sys.argv[1]`` at tick
+#: ``sys.argv[2]``: the movement is the loop run that fills a log and records the ball.
+_NAN_RUNNER = """
+import sys
+from wamctl.loop import ControlLoop
+from wamctl.campaign.inject import NonFinite
+rollout, tick, real, movements = int(sys.argv[1]), int(sys.argv[2]), ControlLoop.run, [0]
+def run(self, controller, n_ticks, *, on_tick=None, log=None):
+    if log is not None and on_tick is not None:
+        movements[0] += 1
+        if movements[0] == rollout:
+            controller = NonFinite(controller, tick, joint=4)
+    return real(self, controller, n_ticks, on_tick=on_tick, log=log)
+ControlLoop.run = run
+from wamctl.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+#: Where the fault of :func:`fault_during_learning` is injected.
+FAULTY_ROLLOUT, FAULTY_TICK = 2, 100
+
+
+def fault_during_learning(root: Path, seed: int, rollouts: int = 3) -> dict[str, Any]:
+    """NaN from the controller in the middle of a rollout; see the module docstring."""
+    run_dir = root / "fault-mid-rollout"
+    cmd = [sys.executable, "-c", _NAN_RUNNER, str(FAULTY_ROLLOUT), str(FAULTY_TICK),
+           *learn_command(run_dir, rollouts, seed)[3:]]
+    done = _run(cmd, root)
+    problems = []
+    if done.returncode != 0:
+        problems.append(f"exit {done.returncode}: {done.stderr.strip()[-300:]}")
+    records = record_hashes(run_dir)
+    if len(records) != rollouts:
+        problems.append(f"{len(records)} records, {rollouts} expected")
+    fault: dict[str, Any] = {}
+    try:
+        with np.load(run_dir / "rollouts" / f"{FAULTY_ROLLOUT:05d}.npz", allow_pickle=False) as rec:
+            meta = json.loads(str(rec["meta"]))
+            rows = int(rec["q"].shape[0])
+            rewards = np.asarray(rec["rewards"])
+        fault = meta.get("fault") or {}
+        ticks = (meta.get("fault_record") or {}).get("tick") or [None]
+        if not meta.get("failed"):
+            problems.append("the faulted rollout is not marked failed")
+        if fault.get("quantity") != "non_finite" or fault.get("tick") != FAULTY_TICK:
+            problems.append(f"stored fault {fault!r}, expected non_finite at tick {FAULTY_TICK}")
+        if "J5" not in str(fault.get("message")):
+            problems.append(f"the stored message does not name J5: {fault.get('message')!r}")
+        if ticks[-1] != FAULTY_TICK:
+            problems.append(f"the stored fault record ends at tick {ticks[-1]}")
+        if rows != FAULTY_TICK + 1:
+            problems.append(f"the record logs {rows} ticks, {FAULTY_TICK + 1} ran")
+        if np.any(rewards):
+            problems.append("a failed rollout with non-zero rewards")
+    except (OSError, KeyError, ValueError) as err:
+        problems.append(f"record {FAULTY_ROLLOUT} unreadable: {err}")
+    failed = (json.loads((run_dir / "summary.json").read_text()).get("failed")
+              if (run_dir / "summary.json").is_file() else None)
+    if failed != [FAULTY_ROLLOUT]:
+        problems.append(f"summary lists failed rollouts {failed}, expected [{FAULTY_ROLLOUT}]")
+    return {"exit_code": done.returncode, "fault": fault.get("message"), "failed": failed,
+            "ok": not problems, "problems": problems}
 
 
 def damaged_record(run_dir: Path, root: Path) -> dict[str, Any]:
