@@ -11,7 +11,8 @@ from loop_fakes import FakeArm
 from wamctl import robot
 from wamctl.backend import create_backend
 from wamctl.campaign import MAX_TICKS_TO_DETECT, loop_faults
-from wamctl.campaign.inject import BackendTap, NonFinite, Stall, damping_stop_torque
+from wamctl.campaign.inject import (BackendTap, NonFinite, Stall, TorqueBeyond, TorqueStep,
+                                   damping_stop_torque)
 from wamctl.campaign.outcome import judge
 from wamctl.clock import FakeTime
 from wamctl.controllers import GravityCompensation
@@ -150,3 +151,37 @@ def test_stall_injector_uses_the_given_sleep():
     for k in range(8):
         stall.update(k, s, tau)
     assert slept == [0.01, 0.01] and stall.injected_at == 3
+
+
+INJECTORS = {
+    "non_finite": lambda inner, at, j: NonFinite(inner, at, j),
+    "torque": lambda inner, at, j: TorqueBeyond(inner, at, j, factor=1.05),
+    "torque_rate": lambda inner, at, j: TorqueStep(inner, at, j, PERIOD, factor=1.5),
+}
+
+
+@settings(max_examples=40, deadline=None)
+@given(kind=st.sampled_from(sorted(INJECTORS)), joint=st.integers(0, 6), at=st.integers(0, 40))
+def test_any_commanded_fault_is_caught_on_its_own_tick_and_damped(kind, joint, at):
+    arm = FakeArm(dynamics=DYN)
+    arm.open()
+    tap = BackendTap(arm)
+    result = ControlLoop(arm, DYN).run(INJECTORS[kind](GravityCompensation(DYN), at, joint), 60,
+                                       log=EpisodeLog.allocate(60))
+    if kind == "torque_rate" and at == 0:
+        # the first command after activation has no predecessor: only its size is bounded
+        assert result.ok
+        return
+    outcome = judge(kind, kind, result, tap, at, DYN, damped=True, joint=joint)
+    assert outcome.passed and outcome.ticks_to_detect == 0, outcome.problems
+
+
+@pytest.mark.parametrize("where", ["read", "write"])
+def test_a_backend_fault_is_judged_with_the_rows_that_went_out(where):
+    arm = FakeArm(dynamics=DYN, fail_at=(30, where, "puck_silent"))
+    arm.open()
+    tap = BackendTap(arm)
+    result = ControlLoop(arm, DYN).run(GravityCompensation(DYN), 60, log=EpisodeLog.allocate(60))
+    outcome = judge("backend", "puck_silent", result, tap, 30, DYN, damped=False)
+    assert outcome.passed, outcome.problems
+    assert result.log.n == (30 if where == "read" else 31)
