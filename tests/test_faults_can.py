@@ -36,7 +36,7 @@ def test_bulk_fuzzing_never_raises_and_counts_every_frame():
 
 
 def test_live_garbage_between_ticks_is_counted_and_harmless():
-    report = fuzz.fuzz_live(frames=1000, ticks=10)
+    report = fuzz.fuzz_live(frames=600, ticks=30)
     assert report.crashes == 0 and report.counted, report.examples
 
 

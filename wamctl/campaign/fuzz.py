@@ -25,8 +25,9 @@ virtual WAM (``drivers.can``, imported by name):
 
 *live* (:func:`fuzz_live`)
     The virtual WAM puts random data frames on the bus between ticks of a
-    running read/write cycle: the backend keeps running (no fault), and the
-    categories still add up to ``frames_received``.
+    running read/write cycle, at a rate the bus could carry: the backend
+    keeps running (no fault), and the categories still add up to
+    ``frames_received``.
 """
 from __future__ import annotations
 
@@ -229,8 +230,14 @@ def fuzz_dispatch(frames: int = 100_000, seed: int = 0) -> FuzzReport:
     return report
 
 
-def fuzz_live(frames: int = 3000, ticks: int = 30, seed: int = 1) -> FuzzReport:
-    """The live stage: garbage data frames from the virtual WAM between real ticks."""
+def fuzz_live(frames: int = 2000, ticks: int = 100, seed: int = 1) -> FuzzReport:
+    """The live stage: garbage data frames from the virtual WAM between real ticks.
+
+    ``frames / ticks`` per tick (default 20): at the rig's 10 ms period a
+    1 Mbit/s bus carries about 90 frames, so the garbage takes a fifth of it
+    besides the regular traffic. (A flood beyond what the bus can carry makes
+    the replies late, and the backend rightly stops with ``late_reply``.)
+    """
     reason = driver_available()
     if reason is not None:
         return FuzzReport(counted=False, skipped=reason)
