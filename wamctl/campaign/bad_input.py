@@ -92,7 +92,8 @@ def run_case(case: BadInputCase) -> BadInputResult:
     if case.requires is not None:
         try:
             importlib.import_module(case.requires)
-            importlib.import_module("wamctl.cli.learn") if "learn" in case.argv[:1] else None
+            if case.argv[0] in ("learn", "play", "teach"):
+                importlib.import_module(f"wamctl.cli.{case.argv[0]}")
         except ImportError as err:
             return BadInputResult(case.name, list(case.argv), None, case.exit_code, "", None, None,
                                   None, skipped=f"{case.requires} is not available: {err}")
@@ -238,6 +239,22 @@ CASES: tuple[BadInputCase, ...] = (
     BadInputCase("learn --demo DMP of 6 joints", _LEARN_DEMO, ("demo.npz", "n_dims", "6"),
                  requires="tasks.ballcup", outputs=("run",),
                  setup=_demo_variant("demo.npz", _dmp_six_joints)),
+    # -- wamctl play / teach ------------------------------------------------------------------
+    BadInputCase("play a broken MJCF", ("play", "arm.xml", "--video", "out.gif"), ("arm.xml",),
+                 requires="wamctl.cli.play", outputs=("out.gif",), setup=_write("arm.xml", BROKEN_MJCF)),
+    BadInputCase("play a missing file", ("play", "nothing.npz", "--video", "out.gif"),
+                 ("nothing.npz",), requires="wamctl.cli.play", outputs=("out.gif",)),
+    BadInputCase("play a demonstration with NaN", ("play", "demo.npz", "--video", "out.gif"),
+                 ("demo.npz", "nan"), requires="tasks.ballcup", outputs=("out.gif",),
+                 setup=_demo_variant("demo.npz", _weights_nan)),
+    BadInputCase("play --fps 0", ("play", "x.npz", "--fps", "0"), ("--fps", "0"),
+                 requires="wamctl.cli.play"),
+    BadInputCase("teach --seconds -1", ("teach", "--seconds", "-1", "--out", "demo.npz"),
+                 ("--seconds", "-1"), requires="wamctl.cli.teach", outputs=("demo.npz",)),
+    BadInputCase("teach --script missing", ("teach", "--script", "none.json", "--out", "demo.npz"),
+                 ("none.json",), requires="wamctl.cli.teach", outputs=("demo.npz",)),
+    BadInputCase("teach --n-basis 0", ("teach", "--n-basis", "0", "--out", "demo.npz"),
+                 ("--n-basis", "0"), requires="wamctl.cli.teach", outputs=("demo.npz",)),
     BadInputCase("learn --resume of no run", ("learn", "ballcup", "--resume", "nothing"),
                  ("nothing",), requires="wamctl.cli.learn", outputs=("nothing",)),
     BadInputCase("learn --resume of a damaged config", ("learn", "ballcup", "--resume", "run"),
