@@ -159,7 +159,8 @@ def judge(name: str, expected: str, result: LoopResult, tap: BackendTap, injecte
 
     # 4. the error names what happened
     if joint is not None and fault.joint != joint:
-        problems.append(f"fault names J{(fault.joint or -1) + 1}, injected on J{joint + 1}")
+        named = "no joint" if fault.joint is None else f"J{fault.joint + 1}"
+        problems.append(f"the fault names {named}, the injection was on J{joint + 1}")
     if expected in UNITS:
         needles = [expected.replace("_", " ")]
     else:   # a monitor fault by its words, a backend fault by its kind
