@@ -373,16 +373,20 @@ def test_status_and_move_drive_the_emulator_with_backend_can(capsys, monkeypatch
     from wamctl.cli import main
 
     # Functional, not timed: two real-time ends share this interpreter (and its
-    # collector) with the rest of the test session, so allow 25 periods (50 ms) per reply.
-    monkeypatch.setattr(can_backend, "REPLY_TIMEOUT_FRACTION", 25.0)
+    # collector) with the rest of the test session, so allow 5 periods (50 ms) per
+    # reply, and run at 100 Hz: a tick that waits for a Python emulator thread takes
+    # a few ms, and a 500 Hz loop whose ticks take longer than its period is stopped
+    # by the loop's overrun policy (wamctl.loop.OverrunPolicy), as it must be.
+    monkeypatch.setattr(can_backend, "REPLY_TIMEOUT_FRACTION", 5.0)
     gc.collect()
     previous = sys.getswitchinterval()
     sys.setswitchinterval(1e-4)     # two real-time ends in one interpreter (control-loop.md)
     channel = f"cli-{uuid.uuid4().hex}"
     emulator = threading.Thread(target=main, daemon=True, args=(
-        ["emulate", "-i", "virtual", "-c", channel, "--activate", "--zeroed", "--seconds", "15"],))
+        ["emulate", "-i", "virtual", "-c", channel, "--activate", "--zeroed", "--seconds", "15",
+         "--period", "0.01"],))
     emulator.start()
-    can_options = ["--backend", "can", "-i", "virtual", "-c", channel]
+    can_options = ["--backend", "can", "-i", "virtual", "-c", channel, "--period", "0.01"]
     try:
         deadline = time.monotonic() + 5.0
         while main(["status", *can_options, "--json"]) != 0:   # until the emulator answers

@@ -55,3 +55,14 @@ def test_the_bad_input_judge_notices_a_written_file_and_a_wrong_code(tmp_path):
     result = bad_input.run_case(case)
     assert not result.passed and result.exit_code == 0
     assert any("exit code 0" in p for p in result.problems)
+
+
+def test_a_bus_that_cannot_be_opened_is_bad_input_naming_the_option():
+    pytest.importorskip("drivers.can")
+    from wamctl.backend import create_backend
+    from wamctl.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="--interface.*nosuchbus"):
+        create_backend("can", interface="nosuchbus", channel="x").open()
+    with pytest.raises(ConfigError, match="--channel.*nosuch0"):
+        create_backend("can", interface="socketcan", channel="nosuch0").open()

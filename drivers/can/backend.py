@@ -85,7 +85,7 @@ import can
 import numpy as np
 
 from wamctl.backend import Backend, BackendFault, JointState, Lifecycle, Status
-from wamctl.errors import BackendError, CommunicationError
+from wamctl.errors import BackendError, CommunicationError, ConfigError
 from wamctl.robot import HOME, N_JOINTS
 
 from . import protocol as p
@@ -135,6 +135,12 @@ _ERROR_CLASS_NAMES = {
 
 #: The values the safety puck's MODE can take.
 SAFETY_MODES = frozenset(int(m) for m in p.SafetyMode)
+#: Errors opening a bus that mean the named channel cannot exist here (bad input, exit 2).
+_NO_SUCH_CHANNEL = {
+    errno.ENODEV: "no such network interface",
+    errno.EAFNOSUPPORT: "this kernel has no SocketCAN (AF_CAN), so no CAN channel exists",
+}
+
 #: The ZERO flag value meaning "the host defined the position since power-up".
 ZEROED = 1
 #: Zeroing policies (see :class:`CanBackend`).
@@ -359,8 +365,17 @@ class CanBackend(Backend):
             options["bitrate"] = self.bitrate
         try:
             return can.Bus(channel=self.channel, interface=self.interface, **options)
+        except can.CanInterfaceNotImplementedError as err:   # unknown name or missing extra
+            raise ConfigError(f"python-can has no usable interface {self.interface!r} ({err})",
+                              source="--interface", value=self.interface) from err
         except (can.CanError, OSError, ValueError, ImportError) as err:
             where = f"interface={self.interface or '(from config)'} channel={self.channel or '(from config)'}"
+            code = getattr(err, "errno", None) or getattr(err, "error_code", None)
+            if code in _NO_SUCH_CHANNEL:   # the user named a channel that cannot be opened here
+                raise ConfigError(f"can: cannot open the CAN bus ({where}): {_NO_SUCH_CHANNEL[code]} "
+                                  f"({err}). On Linux bring the interface up first "
+                                  f"(tools/setup-can.sh)", source="--channel",
+                                  value=self.channel) from err
             raise BackendError(f"can: cannot open the CAN bus ({where}): {err}. On Linux bring "
                                f"the interface up first (tools/setup-can.sh)") from err
 
