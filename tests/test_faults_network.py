@@ -97,3 +97,15 @@ def test_the_ball_stream_binds_and_sends_on_loopback_by_default():
         ball_udp.BallPositionSource(f"0.0.0.0:{port}")
     with pytest.raises(ConfigError, match="loopback"):
         ball_udp.BallPositionSender("192.0.2.1:50555")
+
+
+def test_the_audit_sink_keeps_each_use_for_other_processes(tmp_path):
+    from wamctl.campaign.network import read_sink
+
+    sink = tmp_path / "sockets.jsonl"
+    with SocketAudit(sink=str(sink)), socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+        s.sendto(b"x", ("127.0.0.1", port))
+    assert read_sink(str(sink)) == [("bind", "127.0.0.1", 0), ("sendto", "127.0.0.1", port)]
+    assert read_sink(str(tmp_path / "none.jsonl")) == []

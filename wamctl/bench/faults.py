@@ -22,7 +22,9 @@ bad_input
     Bad options, demonstrations, model files, run directories, CAN channels:
     exit code, message, nothing written.
 network
-    Every inet address a socket used during the campaign; all must be loopback.
+    Every inet address a socket bound, connected or sent to during the
+    campaign, in this process and in its ``wamctl`` subprocesses; all must
+    be loopback.
 
 Rows that cannot run here (no CAN driver, no ``learn`` command) carry
 ``"detected": null`` and a ``"skipped"`` reason. Prints ONE JSON object on
@@ -121,8 +123,12 @@ def run(args: argparse.Namespace) -> int:
         if "bad_input" not in args.skip:
             err.print("[bold]bad input[/bold]")
             report["bad_input"] = [r.as_dict() for r in bad_input.run_all()]
-    report["network"] = {"uses": [list(u) for u in audit.uses],
-                         "non_loopback": [list(u) for u in audit.non_loopback]}
+    from ..campaign.network import is_loopback
+
+    # this process, and every `wamctl` subprocess of the kill -9 section
+    uses = [list(u) for u in audit.uses] + list((report.get("kill9") or {}).get("network_uses", []))
+    report["network"] = {"uses": uses,
+                         "non_loopback": [u for u in uses if not is_loopback(str(u[1]))]}
     report["acceptance"] = acceptance(report, frames, trials)
     report["seconds"] = round(time.perf_counter() - start, 1)
     _tables(err, report)

@@ -101,6 +101,8 @@ class Kill9Report:
     damaged_record: dict[str, Any] | None = None
     skipped: str | None = None
     details: list[dict[str, Any]] = field(default_factory=list)
+    #: Socket uses of every ``wamctl`` subprocess (see :mod:`.network`).
+    network_uses: list[list[Any]] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -112,21 +114,80 @@ def learn_available() -> str | None:
     return None
 
 
-def _env() -> dict[str, str]:
+def _env(root: Path, **faults: str) -> dict[str, str]:
     env = dict(os.environ)
+    env["WAMCTL_CAMPAIGN_SOCKETS"] = str(root / SOCKET_LOG)
+    env.update(faults)
     root = str(Path(__file__).resolve().parents[2])   # this checkout, importable as-is
     env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
     env.setdefault("MUJOCO_GL", "egl")
     return env
 
 
+#: Every ``wamctl`` subprocess of the campaign runs through this: the socket
+#: audit (appending to ``$WAMCTL_CAMPAIGN_SOCKETS``) and the faults named in the
+#: environment (:func:`install_faults`) around :func:`wamctl.cli.main`.
+_RUNNER = """
+import os, sys
+from wamctl.campaign.kill9 import install_faults
+from wamctl.campaign.network import SocketAudit
+install_faults()
+from wamctl.cli import main
+with SocketAudit(sink=os.environ.get("WAMCTL_CAMPAIGN_SOCKETS")):
+    code = main(sys.argv[1:])
+sys.exit(code)
+"""
+#: Socket uses of all subprocesses, in the campaign's work directory.
+SOCKET_LOG = "sockets.jsonl"
+
+
+def install_faults() -> None:
+    """Install the faults the environment asks for (campaign subprocesses only).
+
+    ``WAMCTL_CAMPAIGN_ENOSPC_FROM=n``: ``os.fsync`` fails with ENOSPC from its
+    ``n``-th call on. ``WAMCTL_CAMPAIGN_NAN=r:k``: the movement of rollout ``r``
+    (the loop run that fills a log and records the ball) commands NaN on J5
+    from tick ``k``.
+    """
+    enospc = os.environ.get("WAMCTL_CAMPAIGN_ENOSPC_FROM")
+    if enospc:
+        import errno
+
+        calls, fail_from, real_fsync = [0], int(enospc), os.fsync
+
+        def fsync(fd: int) -> None:
+            calls[0] += 1
+            if calls[0] >= fail_from:
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            real_fsync(fd)
+
+        os.fsync = fsync
+    nan = os.environ.get("WAMCTL_CAMPAIGN_NAN")
+    if nan:
+        from ..loop import ControlLoop
+        from .inject import NonFinite
+
+        rollout, tick = (int(x) for x in nan.split(":"))
+        real_run, movements = ControlLoop.run, [0]
+
+        def run(self: Any, controller: Any, n_ticks: int, *, on_tick: Any = None,
+                log: Any = None) -> Any:
+            if log is not None and on_tick is not None:
+                movements[0] += 1
+                if movements[0] == rollout:
+                    controller = NonFinite(controller, tick, joint=4)
+            return real_run(self, controller, n_ticks, on_tick=on_tick, log=log)
+
+        ControlLoop.run = run  # type: ignore[method-assign]
+
+
 def learn_command(run_dir: Path, rollouts: int, seed: int, resume: bool = False) -> list[str]:
-    base = [sys.executable, "-m", "wamctl", "learn", "ballcup", "--rollouts", str(rollouts)]
+    base = [sys.executable, "-c", _RUNNER, "learn", "ballcup", "--rollouts", str(rollouts)]
     return base + (["--resume", str(run_dir)] if resume else ["--seed", str(seed), "--run-dir", str(run_dir)])
 
 
-def _run(cmd: list[str], cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run(cmd, cwd=cwd, env=_env(), capture_output=True, text=True,
+def _run(cmd: list[str], cwd: Path, **faults: str) -> subprocess.CompletedProcess:
+    return subprocess.run(cmd, cwd=cwd, env=_env(cwd, **faults), capture_output=True, text=True,
                           timeout=COMMAND_TIMEOUT)
 
 
@@ -166,7 +227,7 @@ def _reference(root: Path, rollouts: int, seed: int) -> tuple[list[float], float
 def _trial(root: Path, index: int, delay: float, rollouts: int, seed: int,
            reference: list[float]) -> Trial:
     run_dir = root / f"trial-{index:02d}"
-    proc = subprocess.Popen(learn_command(run_dir, rollouts, seed), cwd=root, env=_env(),
+    proc = subprocess.Popen(learn_command(run_dir, rollouts, seed), cwd=root, env=_env(root),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     time.sleep(delay)
     proc.send_signal(signal.SIGKILL)   # the process we started, by its id
@@ -220,6 +281,9 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
         report.disk_full = disk_full(root, rollouts, seed)
         report.fault_during_learning = fault_during_learning(root, seed)
         report.damaged_record = damaged_record(root / "reference", root)
+        from .network import read_sink
+
+        report.network_uses = [list(use) for use in read_sink(str(root / SOCKET_LOG))]
     report.trials = len(results)
     report.rollouts_lost = sum(t.lost for t in results)
     report.records_changed = sum(t.changed for t in results)
@@ -233,26 +297,11 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
     return report
 
 
-#: Runs ``wamctl`` with ``os.fsync`` failing (ENOSPC) from call number ``n`` on.
-_ENOSPC_RUNNER = """
-import errno, os, sys
-calls, fail_from, real = [0], int(sys.argv[1]), os.fsync
-def fsync(fd):
-    calls[0] += 1
-    if calls[0] >= fail_from:
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-    return real(fd)
-os.fsync = fsync
-from wamctl.cli import main
-sys.exit(main(sys.argv[2:]))
-"""
-
-
 def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_AT_FSYNC) -> dict[str, Any]:
     """The disk fills up during a run; see the module docstring."""
     run_dir = root / "disk-full"
-    cmd = [sys.executable, "-c", _ENOSPC_RUNNER, str(fail_from), *learn_command(run_dir, rollouts, seed)[3:]]
-    done = _run(cmd, root)
+    done = _run(learn_command(run_dir, rollouts, seed), root,
+                WAMCTL_CAMPAIGN_ENOSPC_FROM=str(fail_from))
     message = done.stderr.strip().splitlines()[-1] if done.stderr.strip() else ""
     before = record_hashes(run_dir)
     problems = []
@@ -284,23 +333,6 @@ def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_A
             "resume_exit": resumed, "ok": not problems, "problems": problems}
 
 
-#: Runs ``wamctl`` with NaN injected into the movement of rollout ``sys.argv[1]`` at tick
-#: ``sys.argv[2]``: the movement is the loop run that fills a log and records the ball.
-_NAN_RUNNER = """
-import sys
-from wamctl.loop import ControlLoop
-from wamctl.campaign.inject import NonFinite
-rollout, tick, real, movements = int(sys.argv[1]), int(sys.argv[2]), ControlLoop.run, [0]
-def run(self, controller, n_ticks, *, on_tick=None, log=None):
-    if log is not None and on_tick is not None:
-        movements[0] += 1
-        if movements[0] == rollout:
-            controller = NonFinite(controller, tick, joint=4)
-    return real(self, controller, n_ticks, on_tick=on_tick, log=log)
-ControlLoop.run = run
-from wamctl.cli import main
-sys.exit(main(sys.argv[3:]))
-"""
 #: Where the fault of :func:`fault_during_learning` is injected.
 FAULTY_ROLLOUT, FAULTY_TICK = 2, 100
 
@@ -308,9 +340,8 @@ FAULTY_ROLLOUT, FAULTY_TICK = 2, 100
 def fault_during_learning(root: Path, seed: int, rollouts: int = 3) -> dict[str, Any]:
     """NaN from the controller in the middle of a rollout; see the module docstring."""
     run_dir = root / "fault-mid-rollout"
-    cmd = [sys.executable, "-c", _NAN_RUNNER, str(FAULTY_ROLLOUT), str(FAULTY_TICK),
-           *learn_command(run_dir, rollouts, seed)[3:]]
-    done = _run(cmd, root)
+    done = _run(learn_command(run_dir, rollouts, seed), root,
+                WAMCTL_CAMPAIGN_NAN=f"{FAULTY_ROLLOUT}:{FAULTY_TICK}")
     problems = []
     if done.returncode != 0:
         problems.append(f"exit {done.returncode}: {done.stderr.strip()[-300:]}")

@@ -11,6 +11,7 @@ and are ignored.
 from __future__ import annotations
 
 import ipaddress
+import json
 import socket
 import threading
 from dataclasses import dataclass, field
@@ -37,9 +38,13 @@ class SocketAudit:
     ----------
     uses : list of (str, str, int)
         ``(operation, host, port)`` in call order.
+    sink : str, optional
+        Also append each use to this file as a JSON line, at once (a process
+        that is killed -9 leaves what it did; see :func:`read_sink`).
     """
 
     uses: list[tuple[str, str, int]] = field(default_factory=list)
+    sink: str | None = None
 
     def __post_init__(self) -> None:
         self._lock = threading.Lock()
@@ -53,8 +58,12 @@ class SocketAudit:
         if sock.family not in (socket.AF_INET, socket.AF_INET6):
             return
         if isinstance(address, tuple) and address:
+            use = (op, str(address[0]), int(address[1]) if len(address) > 1 else 0)
             with self._lock:
-                self.uses.append((op, str(address[0]), int(address[1]) if len(address) > 1 else 0))
+                self.uses.append(use)
+                if self.sink is not None:
+                    with open(self.sink, "a") as log:
+                        log.write(json.dumps(use) + "\n")
 
     def __enter__(self) -> "SocketAudit":
         audit = self
@@ -80,3 +89,12 @@ class SocketAudit:
         for name, original in self._saved.items():
             setattr(socket.socket, name, original)
         self._saved.clear()
+
+
+def read_sink(path: str) -> list[tuple[str, str, int]]:
+    """The uses a :class:`SocketAudit` appended to ``path`` (none if it does not exist)."""
+    try:
+        with open(path) as log:
+            return [tuple(json.loads(line)) for line in log if line.strip()]
+    except FileNotFoundError:
+        return []
