@@ -1,0 +1,309 @@
+#!/usr/bin/env python3
+"""Tune every learner's open parameters per task on a small grid; write ``tasks/tuning.json``.
+
+Kober & Peters (2008, §3.2): "All open parameters were manually optimized for each
+algorithm in order to maximize the performance while not destabilizing the
+convergence of the learning process." This script does that reproducibly: for
+each task and method it runs every point of a small grid (:func:`grid_for`, then
+the best point's neighbours, :func:`refine`) for
+``--runs`` learning runs with the benchmark's budget (:data:`TUNE_BUDGET`) and seeds
+disjoint from the benchmark's, scores it, and stores the grid, every score and
+the chosen point. ``EpisodicTask.default_hyper`` reads the chosen points.
+
+Score of a grid point (higher is better), from the mean curve over runs at the
+log-spaced evaluation points after ≥ 1 rollout, so that both speed and final
+level count:
+
+* reaching tasks: mean of −log10(cost) (the paper's log-log view);
+* other tasks: mean of the return.
+
+A point scores −inf (and the reason is recorded) if any of its runs fails (a
+diverging step size drives θ to inf/NaN) or ends with a lower return than θ0:
+such a point "destabilises the convergence". The best point must then also
+survive :data:`CHECK_RUNS` fresh runs, else the next best is checked.
+
+Exploration magnitudes are grid multipliers of a per-task unit
+(:data:`EXPLORATION_UNIT`, in the units of θ: DMP weights, and rad for the
+swing-up goal); step sizes are log-spaced.
+
+Usage (from the repository root, ~10 min on 2 cores)::
+
+    PYTHONPATH=$PWD python tools/tune_learning.py [--tasks reach,viapoint] [--methods power,enac]
+                                                  [--runs 5] [--workers 2]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from tasks import TUNING_FILE, load_task  # noqa: E402
+from wamctl.errors import LearningError  # noqa: E402
+from wamctl.experiment import RunSpec, eval_points, run_learning  # noqa: E402
+from wamctl.learners import LEARNERS  # noqa: E402
+
+#: Tasks tuned by default (ballcup tunes itself: one learning run there costs minutes).
+DEFAULT_TASKS = ("reach", "viapoint", "swingup", "kober1d")
+#: Rollouts per tuning run: the benchmark's own budgets. (Half budgets chose eNAC and
+#: FDG step sizes that were stable for 1000 rollouts and diverged in some runs by 2000.)
+TUNE_BUDGET = {"reach": 2000, "viapoint": 2000, "swingup": 500, "kober1d": 1000}
+#: Root seed of the tuning runs (the benchmark uses --seed 0 by default).
+TUNE_SEED = 20_081_208
+#: One unit of parameter-space exploration per task, in θ's units (DMP weights; the
+#: swing-up's last parameter is its goal, in rad). Grids multiply it.
+EXPLORATION_UNIT: dict[str, Callable[[int], list[float]]] = {
+    "reach": lambda n: [100.0] * n,
+    "viapoint": lambda n: [300.0] * n,
+    "kober1d": lambda n: [math.sqrt(4000.0)] * n,  # Kober's σ² = 4000
+    "swingup": lambda n: [300.0] * (n - 1) + [0.3],
+}
+#: Half-decade grids of exploration multipliers, decade grids of step sizes.
+SIGMA_FACTORS = (0.03, 0.1, 0.3, 1.0, 3.0)
+ACTION_NOISE_FACTORS = (0.001, 0.01, 0.1, 1.0)  # white noise per step on the forcing term
+STEP_SIZES = tuple(10.0 ** k for k in range(-3, 9))  # Kober: FD 1e5, eNAC 1e8
+#: A run "ends below θ0" if its final return is lower by more than this fraction of |R(θ0)|.
+STABILITY_TOLERANCE = 1e-3
+#: Stage 3: fresh runs that the chosen point must survive, and how many fall-backs to try.
+CHECK_RUNS = 20
+CHECK_TRIES = 10
+#: Stage 2 refines the best stage-1 point by these factors on its refined key.
+REFINE = {"step_size": (10 ** -0.5, 10 ** 0.5), "sigma": (10 ** -0.25, 10 ** 0.25)}
+
+Grid = list[dict[str, Any]]
+
+
+def _scaled(unit: list[float], k: float) -> float | list[float]:
+    """k × the unit: a scalar when the unit is uniform (the learners broadcast it)."""
+    values = [float(f"{k * u:.6g}") for u in unit]
+    return values[0] if len(set(values)) == 1 else values
+
+
+def grid_for(method: str, unit: list[float]) -> Grid:
+    """Stage-1 grid of ``method`` for a task whose exploration unit is ``unit``.
+
+    Parameter-space explorers (PoWER, PI^BB, CMA-ES) get σ = k·unit, PoWER and PI^BB
+    with and without their own exploration adaptation; action-noise
+    learners (VPG, eNAC, RWR) explore one scalar σ per step on the forcing term, in
+    units of the weights' unit; FDG perturbs all parameters by U(−δ, δ).
+    """
+    weight_unit = unit[0]
+    if method == "power":  # constant σ (Kober's sample 1) or adapted σ (sample 2)
+        return [{"sigma": _scaled(unit, k), "adapt_variance": adapt}
+                for adapt in (False, True) for k in SIGMA_FACTORS]
+    if method == "pibb":
+        return [{"sigma": _scaled(unit, k), "adapt_covariance": adapt}
+                for adapt in (False, True) for k in SIGMA_FACTORS]
+    if method == "cmaes":
+        uniform = len(set(unit)) == 1
+        return [{"sigma": float(f"{k * weight_unit:.6g}")}
+                | ({} if uniform else {"options": {"CMA_stds": [u / weight_unit for u in unit]}})
+                for k in SIGMA_FACTORS]
+    if method == "rwr":
+        return [{"sigma": float(f"{k * weight_unit:.6g}")} for k in (0.01, 0.03) + SIGMA_FACTORS]
+    if method == "vpg":
+        return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a}
+                for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
+    if method == "enac":
+        # 2n rollouts per update as Kober's eNAC sample: with the minimal n + 1 the
+        # regression is exactly determined and an occasional near-singular batch
+        # throws θ far off for any step size (1 of 20 reach runs at every α).
+        return [{"sigma": float(f"{k * weight_unit:.6g}"), "step_size": a, "batch_size": 2 * len(unit)}
+                for k in ACTION_NOISE_FACTORS for a in STEP_SIZES]
+    if method == "fdg":
+        return [{"perturbation": float(f"{k * weight_unit:.6g}"), "step_size": a}
+                for k in (0.001, 0.01, 0.1) for a in STEP_SIZES]
+    raise KeyError(method)
+
+
+def refine(point: dict[str, Any]) -> Grid:
+    """Stage-2 neighbours of the best stage-1 point (step size if it has one, else σ)."""
+    key = "step_size" if "step_size" in point else "sigma"
+    out = []
+    for factor in REFINE[key]:
+        value = point[key]
+        scaled = [float(f"{factor * v:.6g}") for v in value] if isinstance(value, list) \
+            else float(f"{factor * value:.6g}")
+        out.append(point | {key: scaled})
+    return out
+
+
+#: Methods this script can tune.
+METHODS = ("power", "enac", "vpg", "fdg", "rwr", "pibb", "cmaes")
+
+
+def _safe_run(spec: RunSpec) -> tuple[list[float] | None, str | None]:
+    with np.errstate(all="ignore"):  # a diverging step size overflows; that is its score
+        try:
+            curve = run_learning(spec).curve
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError, LearningError) as err:
+            return None, f"{type(err).__name__}: {err}"[:200]
+    if not np.all(np.isfinite(curve)):
+        return None, "non-finite return"
+    return curve.tolist(), None
+
+
+def score(curves: list[list[float]], reaching: bool) -> float:
+    """Mean over evaluation points ≥ 1 rollout of the mean curve (−log10 cost if reaching)."""
+    mean = np.mean(np.asarray(curves, dtype=float), axis=0)[1:]
+    if reaching:
+        cost = -mean
+        if np.any(cost <= 0):
+            return -math.inf
+        return float(np.mean(-np.log10(cost)))
+    return float(np.mean(mean))
+
+
+def _map_with_progress(pool: ProcessPoolExecutor, specs: list[RunSpec]) -> list[tuple[list[float] | None, str | None]]:
+    """``_safe_run`` over ``specs`` on ``pool``, in order, with a progress bar on stderr."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    futures = {pool.submit(_safe_run, spec): i for i, spec in enumerate(specs)}
+    out: list[Any] = [None] * len(specs)
+    with Progress(TextColumn("tuning"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=Console(stderr=True)) as progress:
+        bar = progress.add_task("runs", total=len(specs))
+        for future in as_completed(futures):
+            out[futures[future]] = future.result()
+            progress.advance(bar)
+    return out
+
+
+def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
+              pool: ProcessPoolExecutor, seed: int = TUNE_SEED) -> list[dict[str, Any]]:
+    """Score every (task, method, hyper) point over ``runs`` seeded runs; one row per point."""
+    children = np.random.SeedSequence(seed).spawn(runs)
+    specs = [RunSpec(task=task, method=method, hyper=tuple(sorted(hyper.items())), seed=children[r],
+                     rollouts=TUNE_BUDGET[task], eval_points=eval_points(TUNE_BUDGET[task]), run_index=r)
+             for task, method, hyper in points for r in range(runs)]
+    outcomes = _map_with_progress(pool, specs)
+    rows = []
+    for p, (task, method, hyper) in enumerate(points):
+        mine = outcomes[p * runs:(p + 1) * runs]
+        errors = [e for c, e in mine if e is not None]
+        curves = [c for c, e in mine if e is None]
+        if not errors:
+            worse = [c for c in curves if c[-1] < c[0] - STABILITY_TOLERANCE * abs(c[0])]
+            if worse:  # a run that ends below θ0's return: the step "destabilises the convergence"
+                errors = [f"unstable: {len(worse)} of {runs} runs ended below the initial return"]
+        value = -math.inf if errors else score(curves, load_task(task).is_reaching)
+        row: dict[str, Any] = {"hyper": hyper, "score": value if math.isfinite(value) else None,
+                               "final_mean": None if errors else float(np.mean([c[-1] for c in curves]))}
+        if errors:
+            row["error"] = errors[0]
+        rows.append(row)
+    return rows
+
+
+def _best(rows: list[dict[str, Any]]) -> dict[str, Any] | None:
+    finite = [row for row in rows if row["score"] is not None]
+    return max(finite, key=lambda row: row["score"]) if finite else None
+
+
+def _check_stability(results: dict[tuple[str, str], list[dict[str, Any]]],
+                     pool: ProcessPoolExecutor) -> dict[tuple[str, str], dict[str, Any] | None]:
+    """Stage 3: re-run each best point with :data:`CHECK_RUNS` fresh seeds; if one of them
+    fails or ends below θ0, mark the row and fall back to the next best, up to
+    :data:`CHECK_TRIES` times (rare divergences of a fixed step size hide in 5 runs).
+    If none survives, the best-scoring point is kept; its row's ``check`` says why."""
+    chosen: dict[tuple[str, str], dict[str, Any] | None] = {}
+    pending = {pair: sorted((r for r in rows if r["score"] is not None), key=lambda r: -r["score"])
+               for pair, rows in results.items()}
+    for _ in range(CHECK_TRIES):
+        todo = [pair for pair in pending if pair not in chosen and pending[pair]]
+        if not todo:
+            break
+        print(f"tuning stage 3: stability check of {len(todo)} points × {CHECK_RUNS} runs", file=sys.stderr)
+        checks = _evaluate([(*pair, pending[pair][0]["hyper"]) for pair in todo], CHECK_RUNS, pool,
+                           seed=TUNE_SEED + 1)
+        for pair, check in zip(todo, checks):
+            row = pending[pair].pop(0)
+            row["check"] = "stable" if check["score"] is not None else check.get("error", "unstable")
+            if check["score"] is not None:
+                chosen[pair] = row
+    for pair, rows in results.items():
+        if pair not in chosen:  # nothing survived: the best-scoring point, flagged by its "check"
+            chosen[pair] = _best(rows)
+    return chosen
+
+
+def tune(tasks: list[str], methods: list[str], runs: int, workers: int) -> dict[str, Any]:
+    """Three stages per (task, method): the grid, the best point's neighbours, a stability check."""
+    start = time.perf_counter()
+    units = {t: EXPLORATION_UNIT[t](load_task(t).initial_params().size) for t in tasks}
+    pairs = [(t, m) for t in tasks for m in methods]
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        stage1 = {pair: [(*pair, h) for h in grid_for(pair[1], units[pair[0]])] for pair in pairs}
+        flat = [p for pair in pairs for p in stage1[pair]]
+        print(f"tuning stage 1: {len(flat)} points × {runs} runs on {workers} workers", file=sys.stderr)
+        rows1 = iter(_evaluate(flat, runs, pool))
+        results = {pair: [next(rows1) for _ in stage1[pair]] for pair in pairs}
+        stage2 = {pair: [(*pair, h) for h in refine(_best(results[pair])["hyper"])] if _best(results[pair])
+                  else [] for pair in pairs}
+        flat = [p for pair in pairs for p in stage2[pair]]
+        print(f"tuning stage 2: {len(flat)} points", file=sys.stderr)
+        rows2 = iter(_evaluate(flat, runs, pool))
+        for pair in pairs:
+            results[pair] += [next(rows2) | {"stage": 2} for _ in stage2[pair]]
+        chosen = _check_stability(results, pool)
+    wall = time.perf_counter() - start
+    table: dict[str, Any] = {t: {} for t in tasks}
+    for (task, method), rows in results.items():
+        best = chosen[task, method]
+        table[task][method] = {"grid": rows, "chosen": best["hyper"] if best else {},
+                               "chosen_score": best["score"] if best else None}
+        print(f"  {task:9s} {method:6s} score {best['score'] if best else None!s:>22} "
+              f"chosen {best['hyper'] if best else None}", file=sys.stderr)
+    table["_meta"] = {t: {"runs": runs, "seed": TUNE_SEED, "budget": TUNE_BUDGET[t],
+                          "score": "mean over eval points >= 1 of the mean curve; -log10(cost) if reaching",
+                          "exploration_unit": units[t], "check_runs": CHECK_RUNS,
+                          "last_tuning_wall_s": round(wall, 1), "workers": workers}
+                      for t in tasks}
+    return table
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
+    parser.add_argument("--methods", default=",".join(m for m in METHODS if m in LEARNERS))
+    parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--out", type=Path, default=TUNING_FILE)
+    args = parser.parse_args(argv)
+    tasks = [t for t in args.tasks.split(",") if t]
+    methods = [m for m in args.methods.split(",") if m]
+    for t in tasks:
+        if t not in TUNE_BUDGET:
+            parser.error(f"argument --tasks: no tuning budget for task {t!r}")
+    for m in methods:
+        if m not in LEARNERS or m not in METHODS:
+            parser.error(f"argument --methods: unknown method {m!r}")
+    if args.runs < 1 or args.workers < 1:
+        parser.error("argument --runs/--workers: must be >= 1")
+    table = tune(tasks, methods, args.runs, args.workers)
+    # merge into an existing file so tuning one method does not forget the others
+    old = json.loads(args.out.read_text()) if args.out.exists() else {}
+    for task, entries in table.items():
+        old.setdefault(task, {}).update(entries)
+    tmp = args.out.with_suffix(".tmp")
+    tmp.write_text(json.dumps(old, indent=1, sort_keys=True) + "\n")
+    tmp.replace(args.out)
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
