@@ -190,11 +190,17 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     channel = f"ballcup-{uuid.uuid4().hex}"
     wam_bus = can.Bus(interface="virtual", channel=channel)
     host_bus = can.Bus(interface="virtual", channel=channel)
-    physics = MujocoArm(scene=build_spec(), q0=robot.START)
+    # 100 Hz, not 500: with the pucks, the string and the ball simulated by a Python
+    # thread of this process a tick takes a few ms, and a loop whose ticks overrun
+    # its period is stopped (wamctl.loop.OverrunPolicy). The DMP is integrated at
+    # the same step.
+    period = 0.01
+    physics = MujocoArm(scene=build_spec(), q0=robot.START, period=period)
     wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address).start()
     backend = CanBackend(bus=host_bus, ball_udp=address, zeroing="home", wake_time=0.02,
-                         reply_timeout=0.05, query_timeout=0.2, probe_timeout=0.1, activate_timeout=2.0)
-    dmp = DMP.from_dict(Demonstration.load(DEFAULT_DEMO).dmp)
+                         reply_timeout=0.05, query_timeout=0.2, probe_timeout=0.1,
+                         activate_timeout=2.0, period=period)
+    dmp = DMP.from_dict({**Demonstration.load(DEFAULT_DEMO).dmp, "dt": period})
     try:
         backend.open()
         wam.press("activate")
