@@ -422,9 +422,55 @@ class Demonstration:
                 raise ConfigError("missing array", source=str(path), field=name)
         if not isinstance(meta.get("dmp"), dict):
             raise ConfigError("missing the fitted DMP", source=str(path), field="dmp")
+        _check_demonstration(str(path), arrays, meta["dmp"])
         dmp = meta.pop("dmp")
         meta.pop("format")
         return cls(arrays["times"], arrays["q"], arrays["dq"], arrays["ball"], dmp, meta)
+
+
+def _check_demonstration(source: str, arrays: Mapping[str, np.ndarray], dmp: Mapping[str, Any]) -> None:
+    """Shapes and finiteness of a demonstration's arrays and fitted DMP.
+
+    ``times`` (N,), ``q`` and ``dq`` (N, 7) finite, ``ball`` (N, 3) (NaN where
+    no ball was seen); the DMP has 7 dimensions and finite ``y0``, ``goal``,
+    ``weights`` and ``amplitude``. Raises ConfigError naming file, field, value.
+    """
+    from . import robot
+    from .errors import ConfigError
+
+    n = np.shape(arrays["times"])[0] if np.ndim(arrays["times"]) == 1 else None
+    if n is None or n < 2:
+        raise ConfigError("must have shape (N >= 2,)", source=source, field="times",
+                          value=str(np.shape(arrays["times"])))
+    for name, width in (("q", robot.N_JOINTS), ("dq", robot.N_JOINTS), ("ball", 3)):
+        if np.shape(arrays[name]) != (n, width):
+            raise ConfigError(f"must have shape ({n}, {width}) like times", source=source,
+                              field=name, value=str(np.shape(arrays[name])))
+    for name in ("times", "q", "dq"):
+        values = np.asarray(arrays[name], dtype=float)
+        bad = np.argwhere(~np.isfinite(values))
+        if bad.size:
+            where = ", ".join(str(int(i)) for i in bad[0])
+            raise ConfigError(f"not finite at [{where}]", source=source, field=name,
+                              value=float(values[tuple(bad[0])]))
+    if dmp.get("n_dims") != robot.N_JOINTS:
+        raise ConfigError(f"the fitted DMP must have {robot.N_JOINTS} dimensions (J1..J7)",
+                          source=source, field="dmp.n_dims", value=dmp.get("n_dims"))
+    for key in ("y0", "goal", "weights", "amplitude"):
+        if key not in dmp:
+            continue
+        try:
+            values = np.asarray(dmp[key], dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError("not an array of numbers", source=source, field=f"dmp.{key}") from None
+        if values.ndim == 0 or values.shape[0] != robot.N_JOINTS:
+            raise ConfigError(f"must have {robot.N_JOINTS} rows (J1..J7)", source=source,
+                              field=f"dmp.{key}", value=str(values.shape))
+        bad = np.argwhere(~np.isfinite(values))
+        if bad.size:
+            where = ", ".join(str(int(i)) for i in bad[0])
+            raise ConfigError(f"not finite at [{where}]", source=source, field=f"dmp.{key}",
+                              value=float(values[tuple(bad[0])]))
 
 
 __all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "Demonstration", "jsonable", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",

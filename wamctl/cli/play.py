@@ -63,7 +63,7 @@ def resolve(source: Path, policy: str) -> dict[str, Any]:
     RunDirectoryError, ConfigError
         The source is not a run directory, record or demonstration (named).
     """
-    from ..store import DEMONSTRATION_FORMAT, RunStore, read_npz
+    from ..store import DEMONSTRATION_FORMAT, Demonstration, RunStore, read_npz
 
     if source.is_dir():
         store = RunStore.open(source)
@@ -89,7 +89,8 @@ def resolve(source: Path, policy: str) -> dict[str, Any]:
         raise ConfigError("no such file or run directory", source=str(source))
     arrays, meta = read_npz(source)
     if meta.get("format") == DEMONSTRATION_FORMAT:
-        return {"dmp": meta["dmp"], "params": None, "scene": meta.get("scene"), "episode": {},
+        demo = Demonstration.load(source)   # checks shapes and values, names what is wrong
+        return {"dmp": demo.dmp, "params": None, "scene": demo.meta.get("scene"), "episode": {},
                 "label": "imitation (demonstration)"}
     if "params" in arrays and source.parent.name == "rollouts":
         config = RunStore.open(source.parent.parent).config
