@@ -87,11 +87,13 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(err, OSError) and err.filename is None:   # e.g. ENOSPC from fsync
+            raise OSError(err.errno, err.strerror, str(path)) from err   # say which file
         raise
     _fsync_dir(path.parent)
     return path
@@ -156,6 +158,8 @@ def read_npz(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[
         The file is missing, truncated or not such an archive (the message names it).
     """
     path = Path(path)
+    if path.is_file() and not zipfile.is_zipfile(path):
+        raise RunDirectoryError(f"{path}: not a NumPy .npz archive (wrong file?)")
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files if name != _META_KEY}

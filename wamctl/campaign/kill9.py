@@ -307,8 +307,10 @@ def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_A
     problems = []
     if done.returncode == 0:
         problems.append("exit code 0 on a full disk")
-    if "No space left on device" not in done.stderr and "disk" not in message.lower():
+    if "No space left on device" not in message:
         problems.append(f"the message does not say the disk is full: {message!r}")
+    if str(run_dir) not in message:
+        problems.append(f"the message does not name the file being written: {message!r}")
     if "Traceback" in done.stderr:
         problems.append("a traceback instead of a message")
     if run_dir.exists() and temporary_files(run_dir):
