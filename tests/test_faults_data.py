@@ -19,6 +19,7 @@ def test_kill9_trials_lose_nothing_and_resume_to_the_uninterrupted_run(tmp_path)
     assert report.disk_full["ok"], report.disk_full
     assert report.disk_full["exit_code"] == 1 and "No space left" in report.disk_full["message"]
     assert report.damaged_record["ok"], report.damaged_record
+    assert report.disk_full_tmpfs["ok"] in (True, None), report.disk_full_tmpfs   # None: not root
     assert report.fault_during_learning["ok"], report.fault_during_learning
     assert report.fault_during_learning["failed"] == [kill9.FAULTY_ROLLOUT]
     assert report.ok

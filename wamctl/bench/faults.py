@@ -158,7 +158,8 @@ def acceptance(report: dict[str, Any], frames: int, trials: int) -> dict[str, bo
                                         and all(not t["problems"] for t in kill["details"])) if ran else None
         out["disk_full_damaged_record_fault_recorded"] = (
             all(bool(kill.get(k) and kill[k]["ok"])
-                for k in ("disk_full", "damaged_record", "fault_during_learning")) if ran else None)
+                for k in ("disk_full", "damaged_record", "fault_during_learning"))
+            and (kill.get("disk_full_tmpfs") or {}).get("ok") is not False if ran else None)
     cases = [c for c in report.get("bad_input", []) if not c.get("skipped")]
     if "bad_input" in report:
         out["bad_input_exit_2_named_nothing_written"] = bool(cases) and all(c["passed"] for c in cases)
@@ -196,9 +197,11 @@ def _tables(console: Console, report: dict[str, Any]) -> None:
                       + (f" ({kill['skipped']})" if kill.get("skipped") else
                          f", records changed {kill['records_changed']}, resumed = uninterrupted "
                          f"{kill['resumed_equal_uninterrupted']}/{kill['trials']}"), markup=False)
-        for key in ("disk_full", "fault_during_learning", "damaged_record"):
+        for key in ("disk_full", "disk_full_tmpfs", "fault_during_learning", "damaged_record"):
             part = kill.get(key)
-            if part:
+            if part and part.get("skipped"):
+                console.print(f"  {key}: skipped ({part['skipped']})", markup=False)
+            elif part:
                 console.print(f"  {key}: {'ok' if part['ok'] else 'FAILED'} (exit {part['exit_code']}: "
                               f"{part.get('message') or part.get('fault')})"
                               + (f" {part['problems']}" if part["problems"] else ""), markup=False)

@@ -17,8 +17,10 @@ kill -9 (:func:`run`)
     the trial then checks that no run directory was half-created and starts
     the command afresh.
 
-disk full (:func:`disk_full`)
-    The learner runs in a subprocess whose ``os.fsync`` fails with ENOSPC
+disk full (:func:`disk_full`, :func:`disk_full_tmpfs`)
+    As root, the run directory lies on a 1.1 MB tmpfs that fills during the
+    fourth record. Everywhere, the learner also runs in a subprocess whose
+    ``os.fsync`` fails with ENOSPC
     from the ``n``-th call on (the store fsyncs every file before it is
     renamed into place, which is where a full disk surfaces on delayed
     allocation file systems). Expected: a non-zero exit, a message saying
@@ -97,6 +99,7 @@ class Kill9Report:
     rollouts_per_trial: int = ROLLOUTS
     reference_seconds: float | None = None
     disk_full: dict[str, Any] | None = None
+    disk_full_tmpfs: dict[str, Any] | None = None
     fault_during_learning: dict[str, Any] | None = None
     damaged_record: dict[str, Any] | None = None
     skipped: str | None = None
@@ -279,6 +282,7 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
         results = [_trial(root, i, float(rng.uniform(KILL_FROM, 1.0) * seconds), rollouts, seed,
                           reference) for i in range(trials)]
         report.disk_full = disk_full(root, rollouts, seed)
+        report.disk_full_tmpfs = disk_full_tmpfs(root, seed)
         report.fault_during_learning = fault_during_learning(root, seed)
         report.damaged_record = damaged_record(root / "reference", root)
         from .network import read_sink
@@ -292,6 +296,7 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
     report.ok = (report.rollouts_lost == 0 and report.records_changed == 0
                  and all(not t.problems for t in results)
                  and bool(report.disk_full and report.disk_full["ok"])
+                 and report.disk_full_tmpfs["ok"] is not False
                  and bool(report.fault_during_learning and report.fault_during_learning["ok"])
                  and bool(report.damaged_record and report.damaged_record["ok"]))
     return report
@@ -337,6 +342,51 @@ def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_A
 
 #: Where the fault of :func:`fault_during_learning` is injected.
 FAULTY_ROLLOUT, FAULTY_TICK = 2, 100
+
+
+#: Size of the tmpfs of :func:`disk_full_tmpfs`: config, summary, learner and about
+#: three records of ~280 kB fit, the fourth does not.
+TMPFS_SIZE = "1100k"
+
+
+def disk_full_tmpfs(root: Path, seed: int, rollouts: int = 6) -> dict[str, Any]:
+    """A real full disk: the run directory on a tiny tmpfs (root only; else skipped).
+
+    The run must stop with a non-zero exit and a message naming the file it
+    could not write, leave only complete records and no temporary file; the
+    tmpfs is then enlarged and ``--resume`` must finish the run.
+    """
+    if not hasattr(os, "geteuid") or os.geteuid() != 0:
+        return {"ok": None, "skipped": "needs root to mount a tmpfs", "problems": []}
+    mount_point = root / "tmpfs"
+    mount_point.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={TMPFS_SIZE}", "tmpfs",
+                              str(mount_point)], capture_output=True, text=True)
+    if mounted.returncode != 0:
+        return {"ok": None, "skipped": f"mount failed: {mounted.stderr.strip()}", "problems": []}
+    problems: list[str] = []
+    try:
+        run_dir = mount_point / "run"
+        done = _run(learn_command(run_dir, rollouts, seed), root)
+        message = done.stderr.strip().splitlines()[-1] if done.stderr.strip() else ""
+        before = record_hashes(run_dir)
+        if done.returncode == 0:
+            problems.append("exit code 0 on a full disk")
+        if "No space left on device" not in message or str(run_dir) not in message:
+            problems.append(f"the message does not say which file did not fit: {message!r}")
+        if temporary_files(run_dir):
+            problems.append(f"temporary files left: {temporary_files(run_dir)}")
+        subprocess.run(["mount", "-o", "remount,size=64m", str(mount_point)], check=True)
+        again = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
+        after = record_hashes(run_dir)
+        if again.returncode != 0 or len(after) != rollouts:
+            problems.append(f"resume on the enlarged disk: exit {again.returncode}, {len(after)} records")
+        if any(after.get(name) != digest for name, digest in before.items()):
+            problems.append("a record written before the disk filled changed")
+    finally:
+        subprocess.run(["umount", str(mount_point)], capture_output=True)
+    return {"exit_code": done.returncode, "message": message, "records_before": len(before),
+            "resume_exit": again.returncode, "ok": not problems, "problems": problems}
 
 
 def fault_during_learning(root: Path, seed: int, rollouts: int = 3) -> dict[str, Any]:
