@@ -185,3 +185,15 @@ def test_a_backend_fault_is_judged_with_the_rows_that_went_out(where):
     outcome = judge("backend", "puck_silent", result, tap, 30, DYN, damped=False)
     assert outcome.passed, outcome.problems
     assert result.log.n == (30 if where == "read" else 31)
+
+
+def test_a_fault_before_the_injection_is_retried_and_reported():
+    from wamctl.campaign.outcome import MAX_ATTEMPTS, FaultOutcome, with_retries
+
+    early = FaultOutcome("x", False, -5, False, "host stalled", problems=["late"])
+    good = FaultOutcome("x", True, 1, False, "ok", stopped=True, exit_code=1, problems=[])
+    runs = iter([early, good])
+    out = with_retries(lambda: next(runs))
+    assert out is good and out.preempted == ["host stalled"] and out.attempts == 2
+    always = with_retries(lambda: FaultOutcome("x", False, -1, False, "stall"))
+    assert always.attempts == MAX_ATTEMPTS and not always.passed

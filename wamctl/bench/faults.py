@@ -184,6 +184,8 @@ def _tables(console: Console, report: dict[str, Any]) -> None:
                           "-" if r["data_lost"] is None else ("YES" if r["data_lost"] else "no"))
             if r["skipped"] or r["problems"]:
                 notes.append(f"{r['name']}: {r['skipped'] or '; '.join(r['problems'])}")
+            for message in r.get("preempted") or []:
+                notes.append(f"{r['name']}: run again, a fault came before the injection: {message}")
         console.print(table)
     fuzz = report.get("fuzz")
     if fuzz:

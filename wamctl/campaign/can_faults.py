@@ -18,12 +18,11 @@ row                   injection                                   expected fault
 ====================  ==========================================  ===============
 
 Ticks to detect are counted from the injection tick, although the earliest
-read that can see the fault is the next one. Shift-idle is only visible by
-polling the safety puck's MODE, which Barrett allows every 10 ms: the rig
-polls every ``ceil(10 ms / period)`` ticks (every tick at 100 Hz; at 500 Hz
-the bound is 5 ticks plus one). Besides the loop-level checks
-(:func:`~wamctl.campaign.outcome.judge`), every puck of the emulator must end
-with zero torque in IDLE mode.
+read that can see the fault is the next one. The backend runs with its
+defaults (2 missed replies make a silent puck, the safety MODE polled every
+tick) except for the start-up waits and the reply deadline. Besides the
+loop-level checks (:func:`~wamctl.campaign.outcome.judge`), every puck of
+the emulator must end with zero torque in IDLE mode.
 
 The driver is imported by name (``drivers.can``, as the backend registry
 does) so the core keeps no import of a driver; without it the rows are
@@ -32,7 +31,6 @@ skipped with the reason.
 from __future__ import annotations
 
 import importlib
-import math
 import sys
 import time
 import uuid
@@ -46,21 +44,19 @@ from ..controllers import Controller, GravityCompensation
 from ..dynamics import ArmDynamics
 from ..loop import ControlLoop, EpisodeLog
 from .inject import BackendTap, Injector
-from .outcome import FaultOutcome, judge
+from .outcome import FaultOutcome, judge, with_retries
 
-#: The CAN rows run at 100 Hz with 4 ms reply deadlines: both ends are Python
-#: threads of one process on a shared machine, and the fault logic is counted
-#: in ticks, not milliseconds.
-CAN_PERIOD = 0.01
-REPLY_TIMEOUT = 0.004
+#: The CAN rows run at 50 Hz with 8 ms reply deadlines: both ends are Python
+#: threads of one process on a shared machine (at 4 ms, about one row in 40
+#: saw every puck "silent" before the injection on a loaded host), and the
+#: fault logic is counted in ticks, not milliseconds.
+CAN_PERIOD = 0.02
+REPLY_TIMEOUT = 0.008
 #: A late reply arrives after the deadline but before the next request [s].
-LATE_DELAY = 0.006
+LATE_DELAY = 0.013
 #: Tick of the injection; ticks run in all.
 INJECT_AT = 30
 N_TICKS = 80
-#: Barrett's minimum gap between messages to the safety puck [s]: the MODE poll
-#: (which is how Shift-idle is seen) runs every ceil(gap / period) ticks.
-SAFETY_GAP = 0.010
 #: GIL switch interval while host and emulator share the interpreter [s].
 SWITCH_INTERVAL = 1e-4
 #: Start-up waits for the emulator (generous: a loaded host).
@@ -106,9 +102,7 @@ class CanRig:
         channel = f"wamctl-faults-{uuid.uuid4().hex}"
         self.buses = [can.Bus(interface="virtual", channel=channel) for _ in range(2)]
         self.wam = driver.VirtualWam(self.buses[0], driver.HeldArm(period=period)).start()
-        options = {**RIG_OPTIONS, "reply_timeout": REPLY_TIMEOUT,
-                   "safety_poll_ticks": max(1, math.ceil(SAFETY_GAP / period - 1e-9)),
-                   **backend_options}
+        options = {**RIG_OPTIONS, "reply_timeout": REPLY_TIMEOUT, **backend_options}
         self.backend = driver.CanBackend(bus=self.buses[1], period=period,
                                          notify=lambda sentence: None, **options)
         try:
@@ -139,7 +133,12 @@ class CanRig:
                 bus.shutdown()
 
 
-def _run(name: str, expected: str, inject: Callable[[CanRig], Any], dynamics: ArmDynamics,
+def _run(*args: Any, **kwargs: Any) -> FaultOutcome:
+    """One row: :func:`_attempt`, repeated if a fault pre-empts the injection."""
+    return with_retries(lambda: _attempt(*args, **kwargs))
+
+
+def _attempt(name: str, expected: str, inject: Callable[[CanRig], Any], dynamics: ArmDynamics,
          joint: int | None = None, **backend_options: Any) -> FaultOutcome:
     reason = driver_available()
     if reason is not None:

@@ -29,6 +29,7 @@ import contextlib
 import os
 import tempfile
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
@@ -39,7 +40,7 @@ from ..dynamics import ArmDynamics
 from ..loop import ControlLoop, EpisodeLog, OverrunPolicy
 from .inject import (BackendTap, Injector, NonFinite, Stall, TorqueBeyond, TorquePush, TorqueStep,
                      ramp_through_limit)
-from .outcome import FaultOutcome, judge
+from .outcome import FaultOutcome, judge, with_retries
 
 #: Tick at which the commanded faults are injected (after the arm has settled in).
 INJECT_AT = 50
@@ -82,7 +83,12 @@ def _first_crossing(tap: BackendTap, joint: int, predicate: Callable[[float, flo
     return None
 
 
-def _run(name: str, expected: str, controller_factory: Callable[[Backend, ArmDynamics], Controller],
+def _run(*args: Any, **kwargs: Any) -> FaultOutcome:
+    """One row: :func:`_attempt`, repeated if a fault pre-empts the injection."""
+    return with_retries(lambda: _attempt(*args, **kwargs))
+
+
+def _attempt(name: str, expected: str, controller_factory: Callable[[Backend, ArmDynamics], Controller],
          n_ticks: int, dynamics: ArmDynamics, *, realtime: bool = False, damped: bool = True,
          joint: int | None = None,
          injected: Callable[[Controller, BackendTap], int | None] | None = None) -> FaultOutcome:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import io
 import math
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -69,6 +70,11 @@ class FaultOutcome:
         Why the row could not run (never faked).
     problems : list of str
         Every check that failed, in words.
+    preempted : list of str
+        Faults of earlier attempts that tripped *before* the injection (the
+        shared host stalled the rig: the loop rightly stopped the arm, but the
+        injected fault was never tested); the row was run again
+        (:func:`with_retries`).
     """
 
     name: str
@@ -81,6 +87,11 @@ class FaultOutcome:
     expected: str = ""
     skipped: str | None = None
     problems: list[str] | None = None
+    preempted: list[str] | None = None
+
+    @property
+    def attempts(self) -> int:
+        return 1 + len(self.preempted or [])
 
     @property
     def passed(self) -> bool:
@@ -92,11 +103,29 @@ class FaultOutcome:
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)
         out["passed"] = None if self.skipped else self.passed
+        out["attempts"] = self.attempts
         return out
 
     @classmethod
     def skip(cls, name: str, expected: str, reason: str) -> "FaultOutcome":
         return cls(name, None, None, None, expected=expected, skipped=reason)
+
+
+#: Attempts per row when a fault trips before the injection (see ``FaultOutcome.preempted``).
+MAX_ATTEMPTS = 3
+
+
+def with_retries(attempt: Callable[[], FaultOutcome]) -> FaultOutcome:
+    """Run ``attempt()`` again (up to :data:`MAX_ATTEMPTS` in all) while its fault came
+    before the injection; the pre-empting faults are kept in ``preempted``."""
+    preempted: list[str] = []
+    for n in range(1, MAX_ATTEMPTS + 1):
+        outcome = attempt()
+        if outcome.ticks_to_detect is None or outcome.ticks_to_detect >= 0 or n == MAX_ATTEMPTS:
+            break
+        preempted.append(outcome.message)
+    outcome.preempted = preempted
+    return outcome
 
 
 def exit_code_and_message(result: LoopResult) -> tuple[int, str]:
