@@ -23,7 +23,8 @@ bad_input
     exit code, message, nothing written.
 network
     Every inet address a socket bound, connected or sent to during the
-    campaign, in this process and in its ``wamctl`` subprocesses; all must
+    campaign, in this process and in its ``wamctl`` subprocesses (including
+    one datagram through the UDP ball stream at its default host); all must
     be loopback.
 
 Rows that cannot run here (no CAN driver, no ``learn`` command) carry
@@ -103,7 +104,7 @@ def _kill9(args: argparse.Namespace, trials: int) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from ..campaign import bad_input
-    from ..campaign.network import SocketAudit
+    from ..campaign.network import SocketAudit, exercise_ball_stream
 
     err = Console(stderr=True)
     frames = 10_000 if args.quick else args.fuzz_frames
@@ -123,11 +124,12 @@ def run(args: argparse.Namespace) -> int:
         if "bad_input" not in args.skip:
             err.print("[bold]bad input[/bold]")
             report["bad_input"] = [r.as_dict() for r in bad_input.run_all()]
+        ball_stream = exercise_ball_stream()
     from ..campaign.network import is_loopback
 
     # this process, and every `wamctl` subprocess of the kill -9 section
     uses = [list(u) for u in audit.uses] + list((report.get("kill9") or {}).get("network_uses", []))
-    report["network"] = {"uses": uses,
+    report["network"] = {"uses": uses, "ball_stream": ball_stream,
                          "non_loopback": [u for u in uses if not is_loopback(str(u[1]))]}
     report["acceptance"] = acceptance(report, frames, trials)
     report["seconds"] = round(time.perf_counter() - start, 1)
@@ -163,7 +165,10 @@ def acceptance(report: dict[str, Any], frames: int, trials: int) -> dict[str, bo
     cases = [c for c in report.get("bad_input", []) if not c.get("skipped")]
     if "bad_input" in report:
         out["bad_input_exit_2_named_nothing_written"] = bool(cases) and all(c["passed"] for c in cases)
-    out["network_loopback_only"] = not report["network"]["non_loopback"]
+    network = report["network"]
+    out["network_loopback_only"] = (not network["non_loopback"]
+                                    and network.get("ball_stream", {}).get("default_is_loopback",
+                                                                           True) is not False)
     return out
 
 

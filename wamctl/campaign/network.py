@@ -98,3 +98,32 @@ def read_sink(path: str) -> list[tuple[str, str, int]]:
             return [tuple(json.loads(line)) for line in log if line.strip()]
     except FileNotFoundError:
         return []
+
+
+def exercise_ball_stream() -> dict[str, Any]:
+    """Send one ball position through the UDP ball stream with its default host.
+
+    Uses ``drivers.can.ball_udp`` (imported by name): the default address, and
+    one datagram from a sender to a source bound on a free port of that host,
+    so an enclosing :class:`SocketAudit` sees where the stream really goes.
+    """
+    import importlib
+
+    import numpy as np
+
+    try:
+        ball_udp = importlib.import_module("drivers.can.ball_udp")
+    except ImportError as err:
+        return {"skipped": f"no ball stream here: {err}"}
+    host, port = ball_udp.parse_address(None)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:   # a free port on that host
+        probe.bind((host, 0))
+        free = probe.getsockname()[1]
+    source = ball_udp.BallPositionSource(f"{host}:{free}")
+    sender = ball_udp.BallPositionSender(f"{host}:{free}")
+    try:
+        sender.send(0.0, np.zeros(3))
+    finally:
+        sender.close()
+        source.close()
+    return {"default": f"{host}:{port}", "default_is_loopback": is_loopback(host)}
