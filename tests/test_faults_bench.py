@@ -11,10 +11,11 @@ from wamctl.cli import main
 
 
 def test_bench_faults_prints_one_json_object_with_every_section(capsys):
-    code = main(["bench", "faults", "--quick", "--skip", "bad_input"])
+    # kill -9 and bad input have their own tests (test_faults_data, below): left out here
+    code = main(["bench", "faults", "--quick", "--skip", "kill9", "--skip", "bad_input"])
     out, err = capsys.readouterr()
     report = json.loads(out)                 # exactly one JSON document on stdout
-    assert set(report) >= {"faults", "fuzz", "kill9", "network", "acceptance"}
+    assert set(report) >= {"faults", "fuzz", "network", "acceptance"} and "kill9" not in report
     names = [row["name"] for row in report["faults"]]
     assert len(names) == len(set(names)) >= 13
     for row in report["faults"]:
@@ -24,7 +25,6 @@ def test_bench_faults_prints_one_json_object_with_every_section(capsys):
         else:
             assert row["passed"], row
     assert {"frames", "crashes"} <= set(report["fuzz"])
-    assert {"trials", "rollouts_lost"} <= set(report["kill9"])
     assert report["network"]["non_loopback"] == []
     # --quick cannot meet the 10^5 frames / 10 trials criteria, so it never claims them
     assert report["acceptance"]["fuzz_frames_ge_1e5"] in (False, None)

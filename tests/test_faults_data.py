@@ -23,3 +23,4 @@ def test_kill9_trials_lose_nothing_and_resume_to_the_uninterrupted_run(tmp_path)
     assert report.fault_during_learning["ok"], report.fault_during_learning
     assert report.fault_during_learning["failed"] == [kill9.FAULTY_ROLLOUT]
     assert report.ok
+    assert {"trials", "rollouts_lost"} <= set(report.as_dict())   # the bench's kill9 object
