@@ -24,3 +24,25 @@ def test_kill9_trials_lose_nothing_and_resume_to_the_uninterrupted_run(tmp_path)
     assert report.fault_during_learning["failed"] == [kill9.FAULTY_ROLLOUT]
     assert report.ok
     assert {"trials", "rollouts_lost"} <= set(report.as_dict())   # the bench's kill9 object
+
+
+def test_a_run_directory_appears_whole_or_not_at_all(tmp_path, monkeypatch):
+    """A crash while a run directory is created leaves nothing at its path (no skeleton
+    that could neither be resumed nor created again), and a second try succeeds."""
+    from wamctl import store
+
+    def crash(path, document):
+        raise OSError(28, "No space left on device")
+
+    target = tmp_path / "runs" / "r1"
+    with monkeypatch.context() as patch:
+        patch.setattr(store, "atomic_write_json", crash)
+        with pytest.raises(OSError):
+            store.RunStore.create(target, {"format": "x"})
+    assert not target.exists() and list((tmp_path / "runs").iterdir()) == []
+    created = store.RunStore.create(target, {"format": "x"})
+    assert (target / "config.json").is_file() and (target / "rollouts").is_dir()
+    assert store.RunStore.open(target).config == created.config == {"format": "x"}
+    (tmp_path / "empty").mkdir()   # an existing empty directory may be the target
+    store.RunStore.create(tmp_path / "empty", {"format": "y"})
+    assert (tmp_path / "empty" / "config.json").is_file()

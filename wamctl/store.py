@@ -28,6 +28,7 @@ import io
 import json
 import os
 import re
+import shutil
 import tempfile
 import zipfile
 from collections.abc import Mapping
@@ -230,9 +231,19 @@ class RunStore:
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunDirectoryError(f"{path}: already exists and is not empty; pass it to --resume "
                                     f"to continue that run, or choose another --run-dir")
-        (path / ROLLOUT_DIR).mkdir(parents=True, exist_ok=True)
         document = json.loads(json.dumps(jsonable(dict(config)), allow_nan=False, default=_json_default))
-        atomic_write_json(path / CONFIG_FILE, document)
+        # Built next to its final place and renamed into it: a crash leaves either
+        # no run directory or one with its config.json, never a skeleton that can
+        # neither be resumed nor created again.
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{path.name}-", dir=path.parent))
+        try:
+            (staging / ROLLOUT_DIR).mkdir()
+            atomic_write_json(staging / CONFIG_FILE, document)
+            os.replace(staging, path)   # also over an empty directory
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
         _fsync_dir(path.parent)
         return cls(path, document)
 

@@ -14,8 +14,9 @@ kill -9 (:func:`run`)
       check: the resumed learner made the same decisions).
 
     A kill that lands before ``config.json`` exists leaves nothing to resume;
-    the trial then checks that no run directory was half-created and starts
-    the command afresh.
+    the trial then checks that no run directory exists at all (not even an
+    empty skeleton, which could neither be resumed nor created again) and
+    starts the command afresh.
 
 disk full (:func:`disk_full`, :func:`disk_full_tmpfs`)
     As root, the run directory lies on a 1.1 MB tmpfs that fills during the
@@ -241,13 +242,10 @@ def _trial(root: Path, index: int, delay: float, rollouts: int, seed: int,
     problems: list[str] = []
     if has_config:
         done = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
-    else:
-        if run_dir.exists() and any(p.is_file() for p in run_dir.rglob("*")):
-            problems.append(f"files without config.json: {sorted(map(str, run_dir.rglob('*')))}")
-        if run_dir.exists():   # an empty skeleton (mkdir before the config): nothing to resume
-            for path in sorted(run_dir.rglob("*"), reverse=True):
-                path.rmdir()
-            run_dir.rmdir()
+    else:   # killed before the run existed: nothing may be there, not even a skeleton
+        if run_dir.exists():
+            problems.append(f"a run directory without config.json: "
+                            f"{sorted(str(p.relative_to(run_dir)) for p in run_dir.rglob('*'))}")
         done = _run(learn_command(run_dir, rollouts, seed), root)
     after = record_hashes(run_dir)
     lost = sum(1 for name in before if name not in after)
