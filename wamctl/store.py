@@ -28,6 +28,7 @@ import io
 import json
 import os
 import re
+import shutil
 import tempfile
 import zipfile
 from collections.abc import Mapping
@@ -87,11 +88,13 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> Path:
             handle.flush()
             os.fsync(handle.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(err, OSError) and err.filename is None:   # e.g. ENOSPC from fsync
+            raise OSError(err.errno, err.strerror, str(path)) from err   # say which file
         raise
     _fsync_dir(path.parent)
     return path
@@ -156,6 +159,8 @@ def read_npz(path: str | os.PathLike[str]) -> tuple[dict[str, np.ndarray], dict[
         The file is missing, truncated or not such an archive (the message names it).
     """
     path = Path(path)
+    if path.is_file() and not zipfile.is_zipfile(path):
+        raise RunDirectoryError(f"{path}: not a NumPy .npz archive (wrong file?)")
     try:
         with np.load(path, allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files if name != _META_KEY}
@@ -226,9 +231,19 @@ class RunStore:
         if path.exists() and (not path.is_dir() or any(path.iterdir())):
             raise RunDirectoryError(f"{path}: already exists and is not empty; pass it to --resume "
                                     f"to continue that run, or choose another --run-dir")
-        (path / ROLLOUT_DIR).mkdir(parents=True, exist_ok=True)
         document = json.loads(json.dumps(jsonable(dict(config)), allow_nan=False, default=_json_default))
-        atomic_write_json(path / CONFIG_FILE, document)
+        # Built next to its final place and renamed into it: a crash leaves either
+        # no run directory or one with its config.json, never a skeleton that can
+        # neither be resumed nor created again.
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f"{_TMP_PREFIX}{path.name}-", dir=path.parent))
+        try:
+            (staging / ROLLOUT_DIR).mkdir()
+            atomic_write_json(staging / CONFIG_FILE, document)
+            os.replace(staging, path)   # also over an empty directory
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
         _fsync_dir(path.parent)
         return cls(path, document)
 
@@ -422,9 +437,55 @@ class Demonstration:
                 raise ConfigError("missing array", source=str(path), field=name)
         if not isinstance(meta.get("dmp"), dict):
             raise ConfigError("missing the fitted DMP", source=str(path), field="dmp")
+        _check_demonstration(str(path), arrays, meta["dmp"])
         dmp = meta.pop("dmp")
         meta.pop("format")
         return cls(arrays["times"], arrays["q"], arrays["dq"], arrays["ball"], dmp, meta)
+
+
+def _check_demonstration(source: str, arrays: Mapping[str, np.ndarray], dmp: Mapping[str, Any]) -> None:
+    """Shapes and finiteness of a demonstration's arrays and fitted DMP.
+
+    ``times`` (N,), ``q`` and ``dq`` (N, 7) finite, ``ball`` (N, 3) (NaN where
+    no ball was seen); the DMP has 7 dimensions and finite ``y0``, ``goal``,
+    ``weights`` and ``amplitude``. Raises ConfigError naming file, field, value.
+    """
+    from . import robot
+    from .errors import ConfigError
+
+    n = np.shape(arrays["times"])[0] if np.ndim(arrays["times"]) == 1 else None
+    if n is None or n < 2:
+        raise ConfigError("must have shape (N >= 2,)", source=source, field="times",
+                          value=str(np.shape(arrays["times"])))
+    for name, width in (("q", robot.N_JOINTS), ("dq", robot.N_JOINTS), ("ball", 3)):
+        if np.shape(arrays[name]) != (n, width):
+            raise ConfigError(f"must have shape ({n}, {width}) like times", source=source,
+                              field=name, value=str(np.shape(arrays[name])))
+    for name in ("times", "q", "dq"):
+        values = np.asarray(arrays[name], dtype=float)
+        bad = np.argwhere(~np.isfinite(values))
+        if bad.size:
+            where = ", ".join(str(int(i)) for i in bad[0])
+            raise ConfigError(f"not finite at [{where}]", source=source, field=name,
+                              value=float(values[tuple(bad[0])]))
+    if dmp.get("n_dims") != robot.N_JOINTS:
+        raise ConfigError(f"the fitted DMP must have {robot.N_JOINTS} dimensions (J1..J7)",
+                          source=source, field="dmp.n_dims", value=dmp.get("n_dims"))
+    for key in ("y0", "goal", "weights", "amplitude"):
+        if key not in dmp:
+            continue
+        try:
+            values = np.asarray(dmp[key], dtype=float)
+        except (TypeError, ValueError):
+            raise ConfigError("not an array of numbers", source=source, field=f"dmp.{key}") from None
+        if values.ndim == 0 or values.shape[0] != robot.N_JOINTS:
+            raise ConfigError(f"must have {robot.N_JOINTS} rows (J1..J7)", source=source,
+                              field=f"dmp.{key}", value=str(values.shape))
+        bad = np.argwhere(~np.isfinite(values))
+        if bad.size:
+            where = ", ".join(str(int(i)) for i in bad[0])
+            raise ConfigError(f"not finite at [{where}]", source=source, field=f"dmp.{key}",
+                              value=float(values[tuple(bad[0])]))
 
 
 __all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "Demonstration", "jsonable", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",

@@ -5,8 +5,9 @@ Each sub-command lives in its own module under :mod:`wamctl.cli` (or
 the module's ``register`` adds a parser whose ``func`` default is called with
 the parsed arguments and returns the exit code.
 
-Exit codes: 0 success, 1 a run failed (safety fault, backend error), 2 bad
-input (the message names the file, field and value), 130 interrupted.
+Exit codes: 0 success, 1 a run failed (safety fault, backend error, an
+operating-system error such as a full disk), 2 bad input (the message names
+the file, field and value), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -56,23 +57,37 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def report_error(err: BaseException) -> int:
+    """Print ``err`` for the operator (stderr) and return the command's exit code.
+
+    Raises ``err`` again if it is not one the command line handles (a bug).
+    """
+    if isinstance(err, ConfigError):
+        print(f"wamctl: error: {err}", file=sys.stderr)
+        return 2
+    if isinstance(err, SafetyFault):
+        print(f"wamctl: SAFETY STOP: {err}", file=sys.stderr)
+        return 1
+    if isinstance(err, WamError):
+        print(f"wamctl: error: {err}", file=sys.stderr)
+        return 1
+    if isinstance(err, KeyboardInterrupt):
+        print("wamctl: interrupted", file=sys.stderr)
+        return 130
+    if isinstance(err, OSError):  # the disk is full, a device vanished: say so, no traceback
+        where = f" ({err.filename})" if err.filename else ""
+        print(f"wamctl: error: {err.strerror or err}{where}", file=sys.stderr)
+        return 1
+    raise err
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except ConfigError as err:
-        print(f"wamctl: error: {err}", file=sys.stderr)
-        return 2
-    except SafetyFault as err:
-        print(f"wamctl: SAFETY STOP: {err}", file=sys.stderr)
-        return 1
-    except WamError as err:
-        print(f"wamctl: error: {err}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:
-        print("wamctl: interrupted", file=sys.stderr)
-        return 130
+    except (WamError, KeyboardInterrupt, OSError) as err:
+        return report_error(err)
 
 
 if __name__ == "__main__":  # pragma: no cover
