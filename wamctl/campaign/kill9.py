@@ -62,8 +62,6 @@ import numpy as np
 
 #: Rollouts per kill -9 trial (each ~0.4 s in the simulation).
 ROLLOUTS = 4
-#: Kill moments are drawn uniformly from this fraction of the reference's wall time to its end.
-KILL_FROM = 0.3
 #: The fsync call from which the disk is "full": config.json takes 3 (file,
 #: directory, parent), each rollout about 6 (record, summary, learner state
 #: and their directories), so this lands in rollout 3.
@@ -228,12 +226,24 @@ def _reference(root: Path, rollouts: int, seed: int) -> tuple[list[float], float
     return returns, seconds
 
 
-def _trial(root: Path, index: int, delay: float, rollouts: int, seed: int,
+def _record_count(run_dir: Path) -> int:
+    rollouts = run_dir / "rollouts"
+    return len(list(rollouts.glob("*.npz"))) if rollouts.is_dir() else 0
+
+
+def _trial(root: Path, index: int, kill_in: int, delay: float, rollouts: int, seed: int,
            reference: list[float]) -> Trial:
+    """Kill -9 the run ``delay`` seconds after its ``kill_in``-th record appeared
+    (``kill_in = 0``: after start), i.e. somewhere inside rollout ``kill_in + 1``."""
     run_dir = root / f"trial-{index:02d}"
+    started = time.monotonic()
     proc = subprocess.Popen(learn_command(run_dir, rollouts, seed), cwd=root, env=_env(root),
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while (kill_in > 0 and _record_count(run_dir) < kill_in and proc.poll() is None
+           and time.monotonic() - started < COMMAND_TIMEOUT):
+        time.sleep(0.002)
     time.sleep(delay)
+    delay = time.monotonic() - started
     proc.send_signal(signal.SIGKILL)   # the process we started, by its id
     proc.wait(timeout=COMMAND_TIMEOUT)
     finished_first = proc.returncode == 0   # the run ended before the signal
@@ -276,9 +286,13 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
         root = Path(tmp)
         reference, seconds = _reference(root, rollouts, seed)
         report = Kill9Report(reference_seconds=round(seconds, 2), rollouts_per_trial=rollouts)
-        # the first ~third of the reference's wall time is interpreter start-up
-        results = [_trial(root, i, float(rng.uniform(KILL_FROM, 1.0) * seconds), rollouts, seed,
-                          reference) for i in range(trials)]
+        # Kill moments spread over the whole run: wait for a random number of
+        # completed records (0 = still starting up), then up to one rollout's
+        # time more, so kills land in start-up, mid-rollout and mid-write alike.
+        per_rollout = seconds / rollouts
+        results = [_trial(root, i, int(rng.integers(0, rollouts)),
+                          float(rng.uniform(0.0, per_rollout)), rollouts, seed, reference)
+                   for i in range(trials)]
         report.disk_full = disk_full(root, rollouts, seed)
         report.disk_full_tmpfs = disk_full_tmpfs(root, seed)
         report.fault_during_learning = fault_during_learning(root, seed)
