@@ -52,6 +52,7 @@ import argparse
 import json
 import re
 import selectors
+import signal
 import socket
 import sys
 import threading
@@ -517,6 +518,10 @@ def main(argv: list[str] | None = None) -> int:
     _say(f"then -i socketcand -c {args.channel} (or put \"interface\"/\"channel\" in CAN_CONFIG: "
          f"{json.dumps(config)})")
     threading.Thread(target=_stdin_commands, args=(hub,), name="canhub-stdin", daemon=True).start()
+    # stop cleanly (and print the statistics) on Ctrl-C or kill, also when started in the
+    # background, where the shell makes SIGINT ignored
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         hub.serve_forever()
     except KeyboardInterrupt:

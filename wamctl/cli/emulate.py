@@ -27,6 +27,7 @@ emulator is a driver, reached through this command only.
 from __future__ import annotations
 
 import argparse
+import gc
 import importlib
 import io
 import json
@@ -168,6 +169,12 @@ def run(args: argparse.Namespace) -> int:
     if interface == "virtual":
         _say("note: the 'virtual' interface reaches only this process; use socketcan/vcan0 "
              "to talk to another program")
+    # The pucks answer within the host's reply deadline (1 ms at 500 Hz), so no
+    # collection may scan the ~50 000 objects of MuJoCo, numpy and the scene
+    # (a full one took 13-19 ms): they are frozen; what the cycle allocates stays
+    # collectable and cheap to scan.
+    gc.collect()
+    gc.freeze()
     try:
         wam.start()
         if args.activate:

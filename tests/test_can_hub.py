@@ -1,0 +1,278 @@
+"""The software CAN bus (:mod:`drivers.can.hub`) against python-can's own socketcand client.
+
+Fast tests: the wire format cross-checked with python-can's converters, the
+handshake, relaying across processes (order, IDs, DLC, data), channels, error
+frames. The slow test runs the user's three terminals: hub, ``wamctl emulate``
+and ``wamctl status`` / ``wamctl move start`` over it.
+"""
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from can.interfaces.socketcand import socketcand as python_can_socketcand
+from hypothesis import given
+from hypothesis import strategies as st
+
+from drivers.can.hub import JOIN_GRACE, LOOPBACK, CanHub, format_frame, parse_send
+
+PROJECT = Path(__file__).resolve().parents[1]
+CHILD_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(
+    [str(PROJECT), *filter(None, [os.environ.get("PYTHONPATH")])])}
+
+
+def connect(hub: CanHub, channel: str = "can0") -> can.BusABC:
+    return can.Bus(interface="socketcand", channel=channel, host=LOOPBACK, port=hub.port,
+                   tcp_tune=True)
+
+
+def random_frames(seed: int, n: int) -> list[can.Message]:
+    """Standard and extended IDs over their whole range, DLC 0..8, random bytes."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for _ in range(n):
+        extended = bool(rng.integers(0, 2))
+        can_id = int(rng.integers(0, (1 << 29) if extended else (1 << 11)))
+        data = bytes(rng.integers(0, 256, int(rng.integers(0, 9)), dtype=np.uint8))
+        frames.append(can.Message(arbitration_id=can_id, is_extended_id=extended, data=data))
+    return frames
+
+
+def same_frame(a: can.Message, b: can.Message) -> bool:
+    return (a.arbitration_id, a.is_extended_id, a.dlc, bytes(a.data)) == \
+        (b.arbitration_id, b.is_extended_id, b.dlc, bytes(b.data))
+
+
+def receive(bus: can.BusABC, n: int, timeout: float = 5.0) -> list[can.Message]:
+    received, deadline = [], time.monotonic() + timeout
+    while len(received) < n and time.monotonic() < deadline:
+        msg = bus.recv(timeout=0.1)
+        if msg is not None:
+            received.append(msg)
+    return received
+
+
+@pytest.fixture
+def hub():
+    with CanHub(0) as running:
+        yield running
+
+
+# ----------------------------------------------------------------------------- wire format
+frames = st.builds(
+    lambda ext, ident, data: can.Message(arbitration_id=ident % ((1 << 29) if ext else (1 << 11)),
+                                         is_extended_id=ext, data=data),
+    st.booleans(), st.integers(0, (1 << 29) - 1), st.binary(max_size=8))
+
+
+@given(frames, st.floats(0, 4e9))
+def test_the_wire_format_round_trips_through_python_cans_own_converters(msg, timestamp):
+    """python-can's ``< send >`` parses back to the frame; our ``< frame >`` parses in
+    python-can to the same frame, with the timestamp to the microsecond."""
+    sent = python_can_socketcand.convert_can_message_to_ascii_message(msg)
+    can_id, extended, data = parse_send(sent[1:-1].split())
+    assert (can_id, extended, data) == (msg.arbitration_id, msg.is_extended_id, bytes(msg.data))
+    text = format_frame(can_id, extended, data, timestamp).decode("ascii")
+    back = python_can_socketcand.convert_ascii_message_to_can_message(text)
+    assert same_frame(back, msg)
+    assert abs(back.timestamp - timestamp) <= 1e-6 + 1e-15 * timestamp
+
+
+@pytest.mark.parametrize("tokens, problem", [
+    (["send", "800", "0"], "out of range"),            # 3 digits: a standard ID, max 7FF
+    (["send", "123", "9"] + ["0"] * 9, "DLC"),
+    (["send", "123", "2", "1"], "data bytes"),
+    (["send", "123", "1", "100"], "byte"),
+    (["send", "12x", "0"], "invalid literal"),
+    (["send", "123"], "needs"),
+])
+def test_malformed_sends_are_refused_with_the_reason(tokens, problem):
+    with pytest.raises(ValueError, match=problem):
+        parse_send(tokens)
+
+
+# ----------------------------------------------------------------------------- protocol
+def _raw_client(hub: CanHub) -> socket.socket:
+    sock = socket.create_connection(hub.address, timeout=2.0)
+    assert sock.recv(64) == b"< hi >"
+    return sock
+
+
+def test_handshake_and_refusals_before_raw_mode(hub):
+    sock = _raw_client(hub)
+    try:
+        sock.sendall(b"< rawmode >")                        # no channel yet
+        assert sock.recv(256).startswith(b"< error ")
+        sock.sendall(b"< open bad/name >")
+        assert sock.recv(256).startswith(b"< error ")
+        sock.sendall(b"< open can0 >")
+        assert sock.recv(64) == b"< ok >"
+        sock.sendall(b"< echo >")
+        assert sock.recv(64) == b"< echo >"
+        sock.sendall(b"< rawmode >")
+        assert sock.recv(64) == b"< ok >"
+    finally:
+        sock.close()
+    assert hub.stats.malformed == 2
+
+
+def test_hub_listens_on_loopback_only():
+    with CanHub(0) as running:
+        assert running.address[0] == "127.0.0.1"
+        assert running._listener.getsockname()[0] == "127.0.0.1"
+
+
+# ----------------------------------------------------------------------------- relaying
+RELAY = textwrap.dedent("""
+    import sys, can
+    bus = can.Bus(interface="socketcand", channel="can0", host="127.0.0.1",
+                  port=int(sys.argv[1]), tcp_tune=True)
+    n = int(sys.argv[2])
+    bus.send(can.Message(arbitration_id=0x7FF, data=b"ready", is_extended_id=False))
+    for _ in range(n):   # echo every frame back unchanged
+        msg = bus.recv(timeout=10.0)
+        if msg is None:
+            sys.exit("timed out")
+        bus.send(can.Message(arbitration_id=msg.arbitration_id, is_extended_id=msg.is_extended_id,
+                             data=msg.data))
+    bus.shutdown()
+""")
+
+
+def test_frames_cross_processes_in_order_with_ids_dlc_and_data(hub):
+    """A child process echoes N random frames: every one comes back, in order, unchanged;
+    a bystander on the bus hears every frame of both directions, one on another channel
+    nothing."""
+    sent = random_frames(seed=7, n=400)
+    host = connect(hub)
+    bystander = connect(hub)
+    elsewhere = connect(hub, "can1")
+    child = subprocess.Popen([sys.executable, "-c", RELAY, str(hub.port), str(len(sent))],
+                             env=CHILD_ENV, stderr=subprocess.PIPE, text=True)
+    try:
+        ready = receive(host, 1, timeout=30.0)
+        assert ready and bytes(ready[0].data) == b"ready", child.stderr
+        for msg in sent:
+            host.send(msg)
+        echoed = receive(host, len(sent))
+        assert child.wait(timeout=10) == 0, child.stderr.read()
+        assert len(echoed) == len(sent)
+        mismatched = [i for i, (a, b) in enumerate(zip(sent, echoed)) if not same_frame(a, b)]
+        assert not mismatched, f"first difference at frame {mismatched[0]}"
+        heard = receive(bystander, 1 + 2 * len(sent))
+        key = lambda m: (m.arbitration_id, m.is_extended_id, m.dlc, bytes(m.data))  # noqa: E731
+        assert sorted(map(key, heard)) == sorted(map(key, [ready[0], *sent, *sent]))
+        assert elsewhere.recv(timeout=0.05) is None
+        assert host.recv(timeout=0.05) is None          # nobody hears its own frames
+    finally:
+        if child.poll() is None:
+            child.kill()
+        for bus in (host, bystander, elsewhere):
+            bus.shutdown()
+
+
+def test_frames_for_a_client_still_in_its_handshake_are_held_not_lost(hub):
+    early = connect(hub)
+    listener = connect(hub)                       # has not sent anything: not joined yet
+    t0 = time.monotonic()
+    early.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+    got = listener.recv(timeout=2.0)
+    assert got is not None and bytes(got.data) == b"\x01"
+    assert time.monotonic() - t0 <= JOIN_GRACE + 1.0
+    early.shutdown()
+    listener.shutdown()
+
+
+def test_injected_error_frames_reach_python_can_as_error_frames(hub):
+    a, b = connect(hub), connect(hub)
+    other = connect(hub, "can1")
+    try:
+        a.send(can.Message(arbitration_id=1, is_extended_id=False))   # join
+        b.send(can.Message(arbitration_id=2, is_extended_id=False))
+        assert receive(a, 1) and receive(b, 1)
+        hub.inject_error("can0", 0x040)           # SocketCAN's CAN_ERR_BUSOFF
+        for bus in (a, b):
+            msg = bus.recv(timeout=2.0)
+            assert msg is not None and msg.is_error_frame and msg.arbitration_id == 0x040
+        assert other.recv(timeout=0.05) is None
+    finally:
+        for bus in (a, b, other):
+            bus.shutdown()
+
+
+def test_the_cli_prints_a_config_python_can_accepts():
+    process = subprocess.Popen([sys.executable, str(PROJECT / "tools" / "canhub.py"), "--port", "0",
+                                "--quiet"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True, env=CHILD_ENV)
+    try:
+        line = process.stdout.readline()
+        assert line.startswith("export CAN_CONFIG='"), process.stderr.read()
+        config = json.loads(line.split("=", 1)[1].strip().strip("'"))
+        os.environ["CAN_CONFIG"] = json.dumps(config)
+        try:   # python-can merges CAN_CONFIG into what the command line gave
+            bus = can.Bus(interface="socketcand", channel="can0")
+        finally:
+            del os.environ["CAN_CONFIG"]
+        assert f"127.0.0.1:{config['port']}" in bus.channel_info
+        bus.shutdown()
+    finally:
+        process.terminate()
+        _, err = process.communicate(timeout=10)
+    assert process.returncode == 0
+    assert '"clients_connected": 1' in err        # stopped cleanly and said what it did
+
+
+# ----------------------------------------------------------------------------- end to end
+#: Backend faults that only say the machine was too slow for the 1 ms reply deadline.
+TIMING_FAULTS = ("'late_reply'", "'puck_silent'")
+
+
+@pytest.mark.slow
+def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
+    """hub + ``wamctl emulate`` + ``wamctl status`` and ``wamctl move start`` as subprocesses.
+
+    On a loaded machine one scheduling stall of a few ms trips the backend's
+    deadline (two missed ticks): such an attempt is retried, any other failure is not.
+    """
+    with CanHub(0) as hub:
+        env = {**CHILD_ENV, "CAN_CONFIG": json.dumps({"host": LOOPBACK, "port": hub.port,
+                                                       "tcp_tune": True})}
+        can_args = ["--backend", "can", "-i", "socketcand", "-c", "can0"]
+        log = open(tmp_path / "emulate.log", "w")
+        emulator = subprocess.Popen(
+            [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcand", "-c", "can0",
+             "--zeroed", "--activate"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+            stderr=log, env=env, cwd=tmp_path, text=True)
+        try:
+            deadline = time.monotonic() + 120
+            while "virtual WAM on" not in (tmp_path / "emulate.log").read_text():
+                assert emulator.poll() is None, (tmp_path / "emulate.log").read_text()
+                assert time.monotonic() < deadline
+                time.sleep(0.1)
+            status = subprocess.run([sys.executable, "-m", "wamctl", "status", *can_args],
+                                    env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+            assert status.returncode == 0, status.stderr
+            assert "socketcand on can0@127.0.0.1" in status.stdout
+            for attempt in range(3):
+                move = subprocess.run([sys.executable, "-m", "wamctl", "move", "start", *can_args,
+                                       "--yes"], env=env, cwd=tmp_path, capture_output=True,
+                                      text=True, timeout=180)
+                if move.returncode == 0:
+                    break
+                assert any(kind in move.stderr for kind in TIMING_FAULTS), move.stderr
+            assert move.returncode == 0, move.stderr
+        finally:
+            emulator.stdin.write("quit\n")
+            emulator.stdin.flush()
+            emulator.wait(timeout=30)
+            log.close()
+    assert emulator.returncode == 0, (tmp_path / "emulate.log").read_text()
