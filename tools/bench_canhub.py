@@ -135,7 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     fifo = _fifo() if args.fifo else False
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     # children inherit SCHED_FIFO through fork/exec
-    hub = subprocess.Popen([sys.executable, str(ROOT / "tools" / "canhub.py"), "--port", "0", "--quiet"],
+    hub_args = ["--port", "0", "--quiet"] + ([] if args.fifo else ["--no-rt"])
+    hub = subprocess.Popen([sys.executable, str(ROOT / "tools" / "canhub.py"), *hub_args],
                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                            text=True, env=env)
     peer_process = None

@@ -50,6 +50,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import re
 import selectors
 import signal
@@ -74,6 +75,9 @@ MAX_COMMAND = 256
 #: Bytes queued for one slow client before its frames are dropped (an overrun,
 #: as a CAN controller whose receive buffer is full loses frames) [bytes].
 MAX_BACKLOG = 4 << 20
+#: SCHED_FIFO priority the CLI asks for (libbarrett's control loop runs at 50):
+#: a bus must not be what makes a reply miss its deadline on a busy machine.
+RT_PRIORITY = 50
 #: Largest classic CAN payload [bytes].
 MAX_DLC = 8
 STANDARD_ID_MAX = 0x7FF
@@ -479,6 +483,15 @@ def _port(text: str) -> int:
     return value
 
 
+def _request_fifo(priority: int) -> str:
+    """SCHED_FIFO for this process (inherited by the threads it starts), when permitted."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, PermissionError, OSError):
+        return "SCHED_OTHER (SCHED_FIFO not permitted: run as root or with CAP_SYS_NICE)"
+    return f"SCHED_FIFO {priority}"
+
+
 def _stdin_commands(hub: CanHub) -> None:
     """``error CHANNEL CLASS`` lines on stdin inject error frames (CLASS in hex)."""
     for line in sys.stdin:
@@ -503,6 +516,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="channel named in the printed config (any name opens its own bus; "
                              "default can0)")
     parser.add_argument("--quiet", action="store_true", help="do not log clients coming and going")
+    parser.add_argument("--no-rt", dest="rt", action="store_false",
+                        help=f"do not ask for SCHED_FIFO {RT_PRIORITY} (default: ask, as the control "
+                             f"loop does)")
     args = parser.parse_args(argv)
     if not _CHANNEL_NAME.match(args.channel):
         parser.error(f"--channel {args.channel!r}: use letters, digits and _.:- (at most 32)")
@@ -511,9 +527,11 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as err:
         _say(f"cannot listen on {LOOPBACK}:{args.port}: {err}")
         return 2
+    scheduling = _request_fifo(RT_PRIORITY) if args.rt else "SCHED_OTHER (--no-rt)"
     config = hub.python_can_config(args.channel)
     connection = {k: config[k] for k in ("host", "port", "tcp_tune")}
-    _say(f"a CAN bus on {LOOPBACK}:{hub.port} (socketcand protocol); in each other terminal:")
+    _say(f"a CAN bus on {LOOPBACK}:{hub.port} (socketcand protocol, {scheduling}); in each "
+         f"other terminal:")
     print(f"export CAN_CONFIG='{json.dumps(connection)}'", flush=True)
     _say(f"then -i socketcand -c {args.channel} (or put \"interface\"/\"channel\" in CAN_CONFIG: "
          f"{json.dumps(config)})")
