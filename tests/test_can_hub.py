@@ -276,3 +276,38 @@ def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
             emulator.wait(timeout=30)
             log.close()
     assert emulator.returncode == 0, (tmp_path / "emulate.log").read_text()
+
+
+# ----------------------------------------------------------------------------- the WAM over it
+def test_the_can_backend_runs_the_virtual_wam_over_the_hub_and_sees_injected_bus_off(hub):
+    """CanBackend and VirtualWam (held arm) on two socketcand connections: start-up,
+    cycles with every reply, and a bus-off error frame from the hub trips ``bus_off``."""
+    from drivers.can import CanBackend, HeldArm, VirtualWam
+    from wamctl.backend import Status
+    from wamctl.robot import HOME
+
+    wam_bus = connect(hub)
+    wam = VirtualWam(wam_bus, HeldArm(HOME), zeroed=True, awake=True).start()
+    wam.press("activate")
+    # generous deadlines: host and pucks share this interpreter (and its GIL) here
+    backend = CanBackend(bus=connect(hub), reply_timeout=0.05, query_timeout=0.5, zeroing="refuse")
+    try:
+        backend.open()
+        backend.activate()
+        assert sorted(backend.pucks) == [1, 2, 3, 4, 5, 6, 7, 10]
+        for _ in range(50):
+            state = backend.read()
+            assert backend.write(np.zeros(7)) is Status.OK, backend.fault
+        np.testing.assert_allclose(state.q, HOME, atol=1e-3)
+        assert backend.stats.missed_replies == 0 and backend.stats.unexpected == 0
+        hub.inject_error("can0", 0x040)
+        for _ in range(20):
+            backend.read()
+            if backend.write(np.zeros(7)) is Status.ERROR:
+                break
+        assert backend.fault is not None and backend.fault.kind == "bus_off", backend.fault
+    finally:
+        backend.close()
+        backend._given_bus.shutdown()
+        wam.stop()
+        wam_bus.shutdown()
