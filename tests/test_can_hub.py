@@ -236,46 +236,62 @@ def test_the_cli_prints_a_config_python_can_accepts():
 TIMING_FAULTS = ("'late_reply'", "'puck_silent'")
 
 
+def _fifo_if_permitted() -> None:
+    """preexec_fn: SCHED_FIFO 50 for an emulator child when permitted (the pucks are
+    hardware; the hub asks for it itself, ``wamctl move`` too), else as it was."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    except (AttributeError, PermissionError, OSError):
+        pass
+
+
 @pytest.mark.slow
 def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
-    """hub + ``wamctl emulate`` + ``wamctl status`` and ``wamctl move start`` as subprocesses.
+    """``tools/canhub.py`` + ``wamctl emulate`` + ``wamctl status`` and ``wamctl move start``,
+    each its own process, as a user runs them in three terminals.
 
     On a loaded machine one scheduling stall of a few ms trips the backend's
     deadline (two missed ticks): such an attempt is retried, any other failure is not.
     """
-    with CanHub(0) as hub:
-        env = {**CHILD_ENV, "CAN_CONFIG": json.dumps({"host": LOOPBACK, "port": hub.port,
-                                                       "tcp_tune": True})}
+    hub = subprocess.Popen([sys.executable, str(PROJECT / "tools" / "canhub.py"), "--port", "0",
+                            "--quiet"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                           stderr=subprocess.DEVNULL, text=True, env=CHILD_ENV)
+    emulator = None
+    try:
+        line = hub.stdout.readline()
+        env = {**CHILD_ENV, "CAN_CONFIG": line.split("=", 1)[1].strip().strip("'")}
         can_args = ["--backend", "can", "-i", "socketcand", "-c", "can0"]
-        log = open(tmp_path / "emulate.log", "w")
-        emulator = subprocess.Popen(
-            [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcand", "-c", "can0",
-             "--zeroed", "--activate"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
-            stderr=log, env=env, cwd=tmp_path, text=True)
-        try:
-            deadline = time.monotonic() + 120
-            while "virtual WAM on" not in (tmp_path / "emulate.log").read_text():
-                assert emulator.poll() is None, (tmp_path / "emulate.log").read_text()
-                assert time.monotonic() < deadline
-                time.sleep(0.1)
-            status = subprocess.run([sys.executable, "-m", "wamctl", "status", *can_args],
-                                    env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
-            assert status.returncode == 0, status.stderr
-            assert "socketcand on can0@127.0.0.1" in status.stdout
-            for attempt in range(3):
-                move = subprocess.run([sys.executable, "-m", "wamctl", "move", "start", *can_args,
-                                       "--yes"], env=env, cwd=tmp_path, capture_output=True,
-                                      text=True, timeout=180)
-                if move.returncode == 0:
-                    break
-                assert any(kind in move.stderr for kind in TIMING_FAULTS), move.stderr
-            assert move.returncode == 0, move.stderr
-        finally:
-            emulator.stdin.write("quit\n")
-            emulator.stdin.flush()
-            emulator.wait(timeout=30)
-            log.close()
-    assert emulator.returncode == 0, (tmp_path / "emulate.log").read_text()
+        log_path = tmp_path / "emulate.log"
+        with open(log_path, "w") as log:
+            emulator = subprocess.Popen(
+                [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcand", "-c", "can0",
+                 "--zeroed", "--activate"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                stderr=log, env=env, cwd=tmp_path, text=True, preexec_fn=_fifo_if_permitted)
+        deadline = time.monotonic() + 120
+        while "virtual WAM on" not in log_path.read_text():
+            assert emulator.poll() is None, log_path.read_text()
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        status = subprocess.run([sys.executable, "-m", "wamctl", "status", *can_args],
+                                env=env, cwd=tmp_path, capture_output=True, text=True, timeout=120)
+        assert status.returncode == 0, status.stderr
+        assert "socketcand on can0@127.0.0.1" in status.stdout
+        for _ in range(3):
+            move = subprocess.run([sys.executable, "-m", "wamctl", "move", "start", *can_args,
+                                   "--yes"], env=env, cwd=tmp_path, capture_output=True,
+                                  text=True, timeout=180)
+            if move.returncode == 0:
+                break
+            assert any(kind in move.stderr for kind in TIMING_FAULTS), move.stderr
+        assert move.returncode == 0, move.stderr
+        emulator.stdin.write("quit\n")
+        emulator.stdin.flush()
+        assert emulator.wait(timeout=30) == 0, log_path.read_text()
+    finally:
+        for process in (emulator, hub):
+            if process is not None and process.poll() is None:
+                process.terminate()
+                process.wait(timeout=10)
 
 
 # ----------------------------------------------------------------------------- the WAM over it
