@@ -3,8 +3,9 @@
 kill -9 (:func:`run`)
     One uninterrupted run of ``R`` rollouts is the reference. Then, per
     trial, the same command (same seed) runs in a subprocess and gets SIGKILL
-    after a seeded random delay drawn uniformly over the reference's wall
-    time; the records on disk are hashed, the run is continued with
+    at a seeded random moment: after a random number of completed records
+    (none: during start-up), plus a random fraction of one rollout's time; the
+    records on disk are hashed, the run is continued with
     ``--resume``, and the trial checks that
 
     * every record that existed at the kill is still there, byte-identical;
