@@ -75,6 +75,7 @@ from __future__ import annotations
 
 import errno
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -210,6 +211,39 @@ def _ask_on_tty(question: str) -> bool:
     except EOFError:
         return False
     return answer.strip().lower() in ("y", "yes")
+
+
+#: python-can interfaces that carry frames over the machine's network rather
+#: than a CAN controller or loopback: ``udp_multicast`` joins a multicast group
+#: on the default route, so its datagrams would leave the machine.
+NETWORK_INTERFACES = ("udp_multicast",)
+#: Set to 1 to allow them anyway (e.g. inside a network namespace of your own).
+ALLOW_NETWORK_ENV = "WAMCTL_ALLOW_NETWORK_CAN"
+
+
+def refuse_network_interfaces(interface: str | None, channel: Any = None) -> None:
+    """Refuse a bus whose frames would leave the machine, unless explicitly allowed.
+
+    The interface may come from python-can's configuration (environment, config
+    files), so it is resolved the way ``can.Bus`` resolves it.
+
+    Raises
+    ------
+    ConfigError
+        For an interface in :data:`NETWORK_INTERFACES` without
+        ``WAMCTL_ALLOW_NETWORK_CAN=1``.
+    """
+    try:
+        resolved = can.util.load_config(config={"interface": interface, "channel": channel}
+                                        if interface else {"channel": channel}).get("interface")
+    except (can.CanInterfaceNotImplementedError, ValueError, KeyError):
+        resolved = interface   # can.Bus will report what is wrong with it
+    if resolved in NETWORK_INTERFACES and os.environ.get(ALLOW_NETWORK_ENV) != "1":
+        raise ConfigError(
+            f"python-can's {resolved!r} interface sends UDP multicast over the network, beyond "
+            f"this machine; use socketcan (vcan0), virtual, or tools/canhub.py (loopback), or run "
+            f"it inside a network namespace of your own with {ALLOW_NETWORK_ENV}=1",
+            source="--interface", value=resolved)
 
 
 class CanBackend(Backend):
@@ -360,6 +394,7 @@ class CanBackend(Backend):
     def _make_bus(self) -> can.BusABC:
         if self._given_bus is not None:
             return self._given_bus
+        refuse_network_interfaces(self.interface, self.channel)
         options: dict[str, Any] = {}
         if self.bitrate is not None:  # a None entry would hide CAN_BITRATE / config files
             options["bitrate"] = self.bitrate
