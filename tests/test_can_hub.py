@@ -260,12 +260,16 @@ def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
     try:
         line = hub.stdout.readline()
         env = {**CHILD_ENV, "CAN_CONFIG": line.split("=", 1)[1].strip().strip("'")}
-        can_args = ["--backend", "can", "-i", "socketcand", "-c", "can0"]
+        # 200 Hz: the reply deadline scales with the period, so a CI machine's
+        # scheduling stall of a few ms does not decide the test; the protocol,
+        # the processes and the hub are the same as at 500 Hz.
+        period = ["--period", "0.005"]
+        can_args = ["--backend", "can", "-i", "socketcand", "-c", "can0", *period]
         log_path = tmp_path / "emulate.log"
         with open(log_path, "w") as log:
             emulator = subprocess.Popen(
                 [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcand", "-c", "can0",
-                 "--zeroed", "--activate"], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                 "--zeroed", "--activate", *period], stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
                 stderr=log, env=env, cwd=tmp_path, text=True, preexec_fn=_fifo_if_permitted)
         deadline = time.monotonic() + 120
         while "virtual WAM on" not in log_path.read_text():

@@ -15,6 +15,7 @@ PACKAGES = ("wamctl", "drivers", "tasks", "tools")
 #: Modules allowed to create inet sockets, and why.
 SOCKET_MODULES = {
     "drivers/can/ball_udp.py": "ball positions over loopback UDP (loopback enforced)",
+    "drivers/can/hub.py": "software CAN bus over loopback TCP (binds 127.0.0.1 only, tested)",
     "wamctl/campaign/network.py": "the audit itself (wraps socket methods, opens none)",
 }
 #: Network clients that have no business in this project.
