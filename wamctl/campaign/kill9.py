@@ -62,7 +62,7 @@ from typing import Any
 import numpy as np
 
 #: Rollouts per kill -9 trial (each ~0.4 s in the simulation).
-ROLLOUTS = 4
+ROLLOUTS = 5
 #: The fsync call from which the disk is "full": config.json takes 3 (file,
 #: directory, parent), each rollout about 6 (record, summary, learner state
 #: and their directories), so this lands in rollout 3.
@@ -227,6 +227,14 @@ def _reference(root: Path, rollouts: int, seed: int) -> tuple[list[float], float
     return returns, seconds
 
 
+def _seconds_per_rollout(run_dir: Path, fallback: float) -> float:
+    """Mean time between consecutive records of a finished run (start-up excluded)."""
+    times = sorted(p.stat().st_mtime for p in (run_dir / "rollouts").glob("*.npz"))
+    if len(times) < 2:
+        return fallback
+    return (times[-1] - times[0]) / (len(times) - 1)
+
+
 def _record_count(run_dir: Path) -> int:
     rollouts = run_dir / "rollouts"
     return len(list(rollouts.glob("*.npz"))) if rollouts.is_dir() else 0
@@ -290,7 +298,7 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
         # Kill moments spread over the whole run: wait for a random number of
         # completed records (0 = still starting up), then up to one rollout's
         # time more, so kills land in start-up, mid-rollout and mid-write alike.
-        per_rollout = seconds / rollouts
+        per_rollout = _seconds_per_rollout(root / "reference", seconds / rollouts)
         results = [_trial(root, i, int(rng.integers(0, rollouts)),
                           float(rng.uniform(0.0, per_rollout)), rollouts, seed, reference)
                    for i in range(trials)]
