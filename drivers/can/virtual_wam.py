@@ -118,6 +118,45 @@ class ArmPhysics(Protocol):
         """Simulated time [s]."""
 
 
+@dataclass(frozen=True)
+class BallAssistant:
+    """The lab assistant who steadies the ball between rollouts.
+
+    On the real robot a person stops the swinging ball by hand once the arm
+    has come to rest at the start pose; the emulated string, lightly damped
+    like a real one (pendulum time constant of seconds), would otherwise take
+    tens of seconds to settle. The assistant acts only while the arm is still:
+
+    * the arm counts as still when no joint has strayed more than
+      :attr:`arm_still_angle` [rad] from where it was :attr:`arm_still_time`
+      [s] ago (a mean speed below ~0.01 rad/s; the instantaneous speed is no
+      test, as the swinging ball itself shakes the held arm by ~0.05 rad/s);
+      then the assistant takes hold;
+    * holding means a viscous force on every body of the string and the
+      ball, against its velocity in the world, ``f_i = -m_i γ v_i``, the rate
+      γ raised linearly from 0 to :attr:`damping_rate` [1/s] over
+      :attr:`grip_time` [s]: a hand around the ball that gently brakes it.
+      For the ball's pendulum (``ω = √(g/L) ≈ 4.8 rad/s``) γ = 2ω is
+      critical damping, so the default 10 /s stops a swing in ~1 s, and the
+      ball comes to rest *where gravity hangs it*, below the cup. The force
+      acts in the world frame, so the swing's momentum goes to the hand, not
+      into the arm (hinge damping between the string's segments would throw it
+      into the cup and jerk the soft wrist); zeroing the velocities instead
+      would freeze a deflected string, which then swings again. Explicit in
+      time, it is stable while ``γ · period ≪ 2``;
+    * it lets go at the first period in which any joint moves faster than
+      :attr:`arm_moving_speed` [rad/s] or strays more than
+      :attr:`arm_still_angle` from where it took hold, so a
+      rollout's swing is pure physics, the same as ``--backend sim``.
+    """
+
+    arm_still_angle: float = 0.01
+    arm_still_time: float = 0.3
+    arm_moving_speed: float = 0.1
+    damping_rate: float = 10.0
+    grip_time: float = 0.3
+
+
 class MujocoArm:
     """The arm simulated by :class:`drivers.sim.MujocoBackend` in lockstep.
 
@@ -128,10 +167,17 @@ class MujocoArm:
         Simulated time per step [s].
     q0 : ndarray, shape (7,)
         Initial joint positions [rad] (default HOME, where a parked WAM rests).
+    assistant : BallAssistant, optional
+        Steadies the string and ball while the arm is still (None: nobody
+        does; a scene without other degrees of freedom than the arm's ignores it).
     """
 
-    def __init__(self, scene: Any = None, period: float = 0.002, q0: np.ndarray = HOME) -> None:
-        from drivers.sim import MujocoBackend   # the sim driver; only needed here
+    def __init__(self, scene: Any = None, period: float = 0.002, q0: np.ndarray = HOME,
+                 assistant: BallAssistant | None = None) -> None:
+        import mujoco                             # only needed here, with the sim driver
+        from drivers.sim import MujocoBackend
+
+        self._body_velocity, self._body_type = mujoco.mj_objectVelocity, mujoco.mjtObj.mjOBJ_BODY
 
         self.period = float(period)
         self._sim = MujocoBackend(period=self.period, realtime=False, scene=scene)
@@ -144,6 +190,18 @@ class MujocoArm:
         j2mp = p.WAM7_TRANSMISSION.j2mp
         self._brake = IDLE_BRAKE * np.einsum("mj,mj->j", j2mp, j2mp)
         self._braked = np.zeros(N_JOINTS, dtype=bool)
+        self._other_dof = np.setdiff1d(np.arange(model.nv), self._dof)
+        # bodies moved by a degree of freedom that is not the arm's: the string and the ball
+        moved = np.zeros(model.nbody, dtype=bool)
+        moved[model.dof_bodyid[self._other_dof]] = True
+        for body in range(1, model.nbody):   # parents come before their children
+            moved[body] |= moved[model.body_parentid[body]]
+        self._string_bodies = np.flatnonzero(moved)
+        self.assistant = assistant if self._other_dof.size else None
+        self.assisting = False
+        self._still_steps = 0
+        self._grip = 0.0
+        self._anchor: np.ndarray | None = None
 
     def joint_positions(self) -> np.ndarray:
         return self._sim.read().q
@@ -152,11 +210,48 @@ class MujocoArm:
         if not np.array_equal(braked, self._braked):
             self._braked = braked.copy()
             self._sim.model.dof_damping[self._dof] = self._damping + np.where(braked, self._brake, 0.0)
+        if self.assistant is not None:
+            self._assist()
         self._sim.write(np.where(braked, 0.0, tau))
         fault = self._sim.fault
         if fault is not None:   # unstable: restart at rest at the last good pose, and say so
             self._sim.reset(self._sim.read().q.copy())
             raise RuntimeError(fault.message)
+
+    def _assist(self) -> None:
+        """The assistant's extra string damping for the next period (see :class:`BallAssistant`)."""
+        helper = self.assistant
+        state = self._sim.read()
+        if self._anchor is None or np.max(np.abs(state.dq)) > helper.arm_moving_speed \
+                or np.max(np.abs(state.q - self._anchor)) > helper.arm_still_angle:
+            self._anchor = state.q.copy()     # moved: stillness is timed from here
+            self._still_steps = 0
+        else:
+            self._still_steps += 1
+        gripping = self._still_steps * self.period - helper.arm_still_time
+        self.assisting = gripping >= 0.0
+        grip = min(1.0, gripping / helper.grip_time) if self.assisting and helper.grip_time > 0 else \
+            float(self.assisting)
+        if grip > 0.0 or self._grip > 0.0:
+            self._brake_string(grip * helper.damping_rate)
+        self._grip = grip
+
+    def _brake_string(self, rate: float) -> None:
+        """Hold ``f_i = -m_i rate v_i`` [N] on the string's and the ball's bodies (0: none)."""
+        if rate <= 0.0:
+            self._sim.clear_wrenches()
+            return
+        model, data = self._sim.model, self._sim.data
+        velocity = np.empty(6)
+        for body in self._string_bodies:   # velocity: [angular, linear] in the world frame
+            self._body_velocity(model, data, self._body_type, body, velocity, 0)
+            data.xfrc_applied[body, :3] = -model.body_mass[body] * rate * velocity[3:]
+
+    def string_speed(self) -> float:
+        """Largest speed of a degree of freedom that is not the arm's [rad/s] (0 if none)."""
+        if not self._other_dof.size:
+            return 0.0
+        return float(np.max(np.abs(self._sim.data.qvel[self._other_dof])))
 
     def ball_position(self) -> np.ndarray | None:
         return self._sim.ball_position()

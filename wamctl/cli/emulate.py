@@ -21,6 +21,12 @@ Faults (``--fault SPEC``, repeatable; ``@SECONDS`` delays it after start)::
     bus_off                a bus-off error frame, then silence
     estop | idle | activate   pendant buttons
 
+With a ball in the scene (``--scene ballcup``) a lab assistant is emulated
+(``--no-assistant`` to dismiss him): once the arm has stood still for 0.3 s
+he brakes the swinging ball to rest below the cup, as a person does on the
+real robot between rollouts, and lets go as soon as the arm moves (see
+``drivers.can.virtual_wam.BallAssistant``).
+
 The physics is imported from the MuJoCo backend (``drivers.sim``): the
 emulator is a driver, reached through this command only.
 """
@@ -123,6 +129,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="pucks 1-4 report joint encoders (6-byte position replies)")
     group.add_argument("--fault", type=parse_fault, action="append", default=[], metavar="SPEC",
                        help="inject a fault, e.g. silent:3@5 or late:2:3@1 (see above); repeatable")
+    group.add_argument("--assistant", action=argparse.BooleanOptionalAction, default=None,
+                       help="emulate the lab assistant who steadies the ball: once the arm has been "
+                            "still for 0.3 s, the string and ball are braked to rest below the cup "
+                            "(~1 s); never while the arm moves (default: on for a scene with a "
+                            "ball, e.g. ballcup)")
     group.add_argument("--seconds", type=positive_float, default=None,
                        help="stop after this many seconds (default: until q / Ctrl-C)")
     parser.set_defaults(func=run)
@@ -148,7 +159,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"cannot open the CAN bus: {err}. On Linux: tools/setup-can.sh vcan0",
                           source="--interface/--channel", value=f"{interface}/{channel}") from err
     try:
-        physics = virtual_wam.MujocoArm(scene=scene, period=args.period, q0=q0)
+        physics = virtual_wam.MujocoArm(scene=scene, period=args.period, q0=q0,
+                                        assistant=virtual_wam.BallAssistant())
+        if not (args.assistant if args.assistant is not None else physics.ball_position() is not None):
+            physics.assistant = None
     except (ValueError, FileNotFoundError, TypeError) as err:
         bus.shutdown()
         raise ConfigError(f"cannot simulate this scene: {err}", source="--scene",
@@ -165,7 +179,8 @@ def run(args: argparse.Namespace) -> int:
     where = getattr(bus, "channel_info", f"{interface}/{channel}")
     _say(f"virtual WAM on {where}: pucks 1-7 + safety puck 10, {args.pacing} pacing, scene "
          f"{args.scene or 'stand'}, {'zeroed' if args.zeroed else 'not zeroed'}, pucks "
-         f"{'ready' if args.awake else 'in reset'}")
+         f"{'ready' if args.awake else 'in reset'}"
+         f"{', assistant steadies the ball' if physics.assistant is not None else ''}")
     if interface == "virtual":
         _say("note: the 'virtual' interface reaches only this process; use socketcan/vcan0 "
              "to talk to another program")
