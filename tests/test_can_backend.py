@@ -404,3 +404,33 @@ def opened_backend():
     wam.stop()
     for bus in buses:
         bus.shutdown()
+
+
+@pytest.mark.parametrize("silent_puck, coupled", [(3, (1, 2)), (6, (4, 5)), (4, (3,))])
+def test_a_missed_reply_holds_the_joints_of_that_motor_and_nothing_else(rig, silent_puck, coupled):
+    # The arm moves, so every fresh sample differs from the last: a joint whose
+    # differential lost a motor's reply must keep its last q and dq (a mix of a
+    # fresh and a stale count is no pose the arm had), every other joint moves on.
+    rng = np.random.default_rng(silent_puck)
+    r = rig()
+    r.backend.open()
+    velocity = rng.choice([-1.0, 1.0], N_JOINTS) * rng.uniform(0.3, 0.6, N_JOINTS)
+    r.arm.place(HOME, velocity)
+    for _ in range(20):
+        state = r.backend.read()
+        time.sleep(0.002)
+    q_before, dq_before = state.q.copy(), state.dq.copy()
+    r.wam.silence(silent_puck)
+    state = r.backend.read()
+    r.wam.silence(silent_puck, False)
+    held = np.zeros(N_JOINTS, dtype=bool)
+    held[list(coupled)] = True
+    assert r.backend.stats.missed_replies == 1 and r.backend.fault is None
+    np.testing.assert_array_equal(state.q[held], q_before[held])
+    np.testing.assert_array_equal(state.dq[held], dq_before[held])
+    assert np.all(state.q[~held] != q_before[~held])
+    # the next sample is differenced over the real time since the last one
+    for _ in range(3):
+        time.sleep(0.002)
+        state = r.backend.read()
+    np.testing.assert_allclose(state.dq, velocity, rtol=0.2, atol=0.05)

@@ -43,6 +43,13 @@ request times, filtered by a first-order low-pass ``omega / (s + omega)``
 
     dq_k = dq_{k-1} + (1 - exp(-omega dt)) (v_k - dq_{k-1})
 
+Missing replies: a joint is sampled in a tick only when every motor of its
+differential answered (J2/J3 share motors 2 and 3, J5/J6 motors 5 and 6; a
+mix of a fresh and a stale count is no position the arm ever had). A joint
+not sampled keeps its last q and dq, and its next sample is differenced
+against that last one over the real time between their requests
+(``dt = t_k - t_last``), so one missed reply neither jumps q nor spikes dq.
+
 Faults (never raised from ``read``/``write``: :attr:`fault` is set, torques are
 zeroed and the pucks are put to IDLE at once, the call returns ERROR):
 
@@ -355,6 +362,8 @@ class CanBackend(Backend):
         self._q_sample = np.zeros(N_JOINTS)
         self._t_sample = np.zeros(N_JOINTS)
         self._velocity_primed = np.zeros(N_JOINTS, dtype=bool)
+        #: [j, m]: joint j's position depends on motor m
+        self._joint_motors = np.abs(self.transmission.m2jp) > 0.0
 
     # ---------------------------------------------------------------------- bus
     def _make_bus(self) -> can.BusABC:
@@ -942,10 +951,14 @@ class CanBackend(Backend):
                                       f"puck's power and cable", worst)
 
     def _update_state(self, t: float) -> None:
+        """q and dq from this tick's counts; see "Missing replies" in the module docstring."""
         state = self._state
         theta_m = self._counts * self._rad_per_count
         q = self.transmission.m2jp @ theta_m
-        fresh = self._fresh & self._have_counts
+        # q_j mixes the motors of its differential (J2/J3, J5/J6): it is a
+        # sample of this tick only if every one of them answered
+        motor_fresh = self._fresh & self._have_counts
+        fresh = ~np.any(self._joint_motors & ~motor_fresh, axis=1)
         dt = t - self._t_sample
         update = fresh & self._velocity_primed & (dt > 0.0)
         if update.any():
@@ -957,7 +970,7 @@ class CanBackend(Backend):
         newly = fresh & ~self._velocity_primed
         state.dq[newly] = 0.0
         self._velocity_primed |= fresh
-        state.q[:] = q
+        state.q[fresh] = q[fresh]        # a stale joint keeps its last sample
         state.t = t
 
     def write(self, tau: np.ndarray) -> Status:
