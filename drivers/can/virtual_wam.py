@@ -174,10 +174,7 @@ class MujocoArm:
 
     def __init__(self, scene: Any = None, period: float = 0.002, q0: np.ndarray = HOME,
                  assistant: BallAssistant | None = None) -> None:
-        import mujoco                             # only needed here, with the sim driver
-        from drivers.sim import MujocoBackend
-
-        self._body_velocity, self._body_type = mujoco.mj_objectVelocity, mujoco.mjtObj.mjOBJ_BODY
+        from drivers.sim import MujocoBackend   # the sim driver; only needed here
 
         self.period = float(period)
         self._sim = MujocoBackend(period=self.period, realtime=False, scene=scene)
@@ -197,6 +194,9 @@ class MujocoArm:
         for body in range(1, model.nbody):   # parents come before their children
             moved[body] |= moved[model.body_parentid[body]]
         self._string_bodies = np.flatnonzero(moved)
+        self._string_roots = model.body_rootid[self._string_bodies]
+        self._string_masses = model.body_mass[self._string_bodies].copy()
+        self._data = self._sim.data   # the one MjData; read as the last step left it
         self.assistant = assistant if self._other_dof.size else None
         self.assisting = False
         self._still_steps = 0
@@ -237,15 +237,22 @@ class MujocoArm:
         self._grip = grip
 
     def _brake_string(self, rate: float) -> None:
-        """Hold ``f_i = -m_i rate v_i`` [N] on the string's and the ball's bodies (0: none)."""
+        """Hold ``f_i = -m_i rate v_i`` [N] on the string's and the ball's bodies (0: none).
+
+        ``v_i``, the velocity of body i's centre of mass, comes from the
+        velocities MuJoCo computed in the last step (one physics step old:
+        ``rate · dt ≪ 1``, so the lag does not matter), without a new
+        ``mj_forward``: ``v_i = v_c + ω_i × (x_i - c)``, with ``cvel_i = [ω_i, v_c]``
+        given at the subtree centre ``c`` of the tree's root body.
+        """
+        data, bodies = self._data, self._string_bodies
         if rate <= 0.0:
-            self._sim.clear_wrenches()
+            data.xfrc_applied[bodies, :3] = 0.0
             return
-        model, data = self._sim.model, self._sim.data
-        velocity = np.empty(6)
-        for body in self._string_bodies:   # velocity: [angular, linear] in the world frame
-            self._body_velocity(model, data, self._body_type, body, velocity, 0)
-            data.xfrc_applied[body, :3] = -model.body_mass[body] * rate * velocity[3:]
+        cvel = data.cvel[bodies]
+        lever = data.xipos[bodies] - data.subtree_com[self._string_roots]
+        velocity = cvel[:, 3:] + np.cross(cvel[:, :3], lever)
+        data.xfrc_applied[bodies, :3] = -rate * self._string_masses[:, None] * velocity
 
     def string_speed(self) -> float:
         """Largest speed of a degree of freedom that is not the arm's [rad/s] (0 if none)."""
