@@ -21,7 +21,7 @@ from hypothesis import strategies as st
 from drivers.can import CanBackend, HeldArm, MujocoArm, VirtualWam
 from drivers.can import ball_udp
 from drivers.can import protocol as p
-from drivers.can.virtual_wam import resolve_scene
+from drivers.can.virtual_wam import BallAssistant, resolve_scene
 from drivers.sim import STAND_SCENE, MujocoBackend
 from wamctl.backend import Status
 from wamctl.cli import emulate as emulate_cli
@@ -402,3 +402,82 @@ def test_status_and_move_drive_the_emulator_with_backend_can(capsys, monkeypatch
     q = np.array([row["q_rad"] for row in report["joints"]])
     np.testing.assert_allclose(q, START, atol=5e-3)
     assert report["backend"]["backend"] == "can" and report["backend"]["safety_mode"] == "ACTIVE"
+
+
+# -- the lab assistant who steadies the ball --------------------------------------------------
+def _hold_or_swing(arm: MujocoArm, dynamics: ArmDynamics, seconds: float, amplitude: float = 0.0,
+                   t0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Track START + amplitude sin(2 pi t) on J2, J4, J6 with SL's PD gains for ``seconds``;
+    returns (ball positions (n, 3) [m], assisting flags (n,))."""
+    n = int(round(seconds / arm.period))
+    balls, assisting = np.empty((n, 3)), np.empty(n, dtype=bool)
+    wave = np.array([0.0, 1.0, 0.0, 1.0, 0.0, 1.0, 0.0])
+    for k in range(n):
+        t = t0 + k * arm.period
+        reference = START + amplitude * np.sin(2 * np.pi * t) * wave
+        velocity = amplitude * 2 * np.pi * np.cos(2 * np.pi * t) * wave
+        state = arm._sim.read()
+        tau = dynamics.gravity(state.q) + KP_SL * (reference - state.q) + KD_SL * (velocity - state.dq)
+        arm.step(tau, np.zeros(N_JOINTS, dtype=bool))
+        balls[k], assisting[k] = arm.ball_position(), arm.assisting
+    return balls, assisting
+
+
+def _kicked_ballcup_arm(assistant: BallAssistant | None) -> tuple[MujocoArm, np.ndarray]:
+    arm = MujocoArm(scene=resolve_scene("ballcup"), q0=START, assistant=assistant)
+    hanging = arm.ball_position().copy()          # the scene starts with the string hanging still
+    arm._sim.data.qvel[arm._other_dof[:2]] = [3.0, 2.0]     # a swing of ~1.4 m/s
+    return arm, hanging
+
+
+def test_the_assistant_stops_the_swinging_ball_below_the_cup_once_the_arm_is_still():
+    dynamics = ArmDynamics()
+    period = 0.002
+    speeds = {}
+    for helper in (None, BallAssistant()):
+        arm, hanging = _kicked_ballcup_arm(helper)
+        balls, assisting = _hold_or_swing(arm, dynamics, 2.0)
+        speeds[helper is not None] = np.linalg.norm(np.diff(balls, axis=0), axis=1) / period
+        if helper is not None:
+            # still within 0.3 s + a few ticks of the kick, at rest 1.5 s later, where it hangs
+            assert assisting[int(0.45 / period)]
+            assert np.all(speeds[True][int(1.5 / period):] < 0.02), speeds[True].max()
+            np.testing.assert_allclose(balls[-1], hanging, atol=0.005)
+            # the arm starts to move: the assistant lets go at once, the brake is off
+            _, assisting = _hold_or_swing(arm, dynamics, 0.1, amplitude=0.3)
+            assert not assisting[int(0.02 / period):].any()
+            assert not np.any(arm._sim.data.xfrc_applied)
+        arm.close()
+    assert speeds[False][int(1.5 / period):].max() > 0.1    # nobody steadies it: it swings on
+
+
+def test_the_assistant_never_touches_the_ball_while_the_arm_moves():
+    dynamics = ArmDynamics()
+    paths = []
+    for helper in (None, BallAssistant()):
+        arm, _ = _kicked_ballcup_arm(helper)
+        balls, assisting = _hold_or_swing(arm, dynamics, 2.0, amplitude=0.2)
+        assert not assisting.any()
+        paths.append(balls)
+        arm.close()
+    np.testing.assert_array_equal(paths[0], paths[1])    # pure physics: bit for bit
+
+
+def test_emulate_brings_the_assistant_for_ball_scenes_only(monkeypatch):
+    parser = argparse.ArgumentParser()
+    emulate_cli.register(parser.add_subparsers())
+    made = []
+    real = emulate_cli.importlib.import_module("drivers.can.virtual_wam").MujocoArm
+
+    def recording(*args, **kwargs):
+        made.append(real(*args, **kwargs))
+        return made[-1]
+
+    monkeypatch.setattr("drivers.can.virtual_wam.MujocoArm", recording)
+    for flags, expected in (([], False), (["--scene", "ballcup"], True),
+                            (["--scene", "ballcup", "--no-assistant"], False)):
+        args = parser.parse_args(["emulate", "-i", "virtual", "-c", f"a-{uuid.uuid4().hex}",
+                                  "--seconds", "0.05", *flags])
+        monkeypatch.setattr(sys, "stdin", None)
+        assert args.func(args) == 0
+        assert (made[-1].assistant is not None) is expected, flags
