@@ -434,3 +434,18 @@ def test_a_missed_reply_holds_the_joints_of_that_motor_and_nothing_else(rig, sil
         time.sleep(0.002)
         state = r.backend.read()
     np.testing.assert_allclose(state.dq, velocity, rtol=0.2, atol=0.05)
+
+
+def test_max_missed_comes_from_the_argument_or_the_environment(monkeypatch):
+    from drivers.can.backend import DEFAULT_MAX_MISSED, MAX_MISSED_VARIABLE
+    from wamctl.errors import ConfigError
+    monkeypatch.delenv(MAX_MISSED_VARIABLE, raising=False)
+    assert CanBackend(interface="virtual", channel="x").max_missed == DEFAULT_MAX_MISSED == 2
+    monkeypatch.setenv(MAX_MISSED_VARIABLE, "5")
+    assert CanBackend(interface="virtual", channel="x").max_missed == 5
+    assert CanBackend(interface="virtual", channel="x", max_missed=3).max_missed == 3
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(MAX_MISSED_VARIABLE, bad)
+        with pytest.raises(ConfigError, match=MAX_MISSED_VARIABLE) as err:
+            CanBackend(interface="virtual", channel="x")
+        assert bad in str(err.value)

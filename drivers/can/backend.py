@@ -82,6 +82,7 @@ from __future__ import annotations
 
 import errno
 import math
+import os
 import sys
 import time
 from collections.abc import Callable, Iterable
@@ -102,6 +103,10 @@ from .ball_udp import BallPositionSource
 #: 7-DOF exchange needs ~0.85 ms of a 1 Mbit/s bus (WAM manual), so half of a
 #: 2 ms period leaves the rest for the controller.
 REPLY_TIMEOUT_FRACTION = 0.5
+#: Consecutive missed replies of one puck that make a fault, and the
+#: environment variable that may raise it (see ``CanBackend(max_missed=)``).
+DEFAULT_MAX_MISSED = 2
+MAX_MISSED_VARIABLE = "WAMCTL_CAN_MAX_MISSED"
 #: Most frames taken from the receive queue without waiting, per drain or after
 #: a deadline: a full 1 Mbit/s bus carries ~15 frames per 2 ms tick, so this
 #: only bites when something floods the bus (which must not stall the loop).
@@ -219,6 +224,21 @@ def _ask_on_tty(question: str) -> bool:
     return answer.strip().lower() in ("y", "yes")
 
 
+def _environment_max_missed() -> int:
+    """``WAMCTL_CAN_MAX_MISSED`` (an int >= 1) or :data:`DEFAULT_MAX_MISSED`."""
+    text = os.environ.get(MAX_MISSED_VARIABLE)
+    if text is None or not text.strip():
+        return DEFAULT_MAX_MISSED
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise ConfigError("must be an integer >= 1 (missed position replies that make a fault)",
+                          source=MAX_MISSED_VARIABLE, field="max_missed", value=text)
+    return value
+
+
 class CanBackend(Backend):
     """A Barrett WAM (7 joint pucks + safety puck) on a python-can bus.
 
@@ -239,8 +259,12 @@ class CanBackend(Backend):
     reply_timeout : float, optional
         Deadline for the position replies after the request [s]
         (default ``REPLY_TIMEOUT_FRACTION * period`` = ``period / 2``).
-    max_missed : int
-        Consecutive missing replies of one puck that make a fault (default 2).
+    max_missed : int, optional
+        Consecutive missing replies of one puck that make a fault (default 2,
+        or the environment's ``WAMCTL_CAN_MAX_MISSED``, as python-can reads
+        ``CAN_CONFIG``: for a host that cannot be kept free of multi-period
+        stalls, e.g. an emulator on a shared VM. A real arm's host should not
+        need it: N missed ticks are N periods of the arm uncontrolled).
     safety_poll_ticks : int
         Ask the safety puck's MODE every this many ticks (default 1, so a
         Shift-idle is seen within 2 ticks; it adds 2 short frames per tick,
@@ -285,7 +309,7 @@ class CanBackend(Backend):
     def __init__(self, interface: str | None = None, channel: Any = None, bitrate: int | None = None,
                  ball_udp: str | None = None, period: float = 0.002, *,
                  bus: can.BusABC | None = None, reply_timeout: float | None = None,
-                 max_missed: int = 2, safety_poll_ticks: int = 1,
+                 max_missed: int | None = None, safety_poll_ticks: int = 1,
                  velocity_fault: float = DEFAULT_VELOCITY_FAULT,
                  torque_fault: float = DEFAULT_TORQUE_FAULT, zeroing: str = "prompt",
                  home: np.ndarray = HOME, transmission: p.Transmission = p.WAM7_TRANSMISSION,
@@ -297,6 +321,8 @@ class CanBackend(Backend):
         super().__init__(period)
         if zeroing not in ZEROING_POLICIES:
             raise ValueError(f"zeroing must be one of {ZEROING_POLICIES}, got {zeroing!r}")
+        if max_missed is None:
+            max_missed = _environment_max_missed()
         if max_missed < 1 or safety_poll_ticks < 1:
             raise ValueError(f"max_missed and safety_poll_ticks must be >= 1, got "
                              f"{max_missed} and {safety_poll_ticks}")
