@@ -449,3 +449,33 @@ def test_max_missed_comes_from_the_argument_or_the_environment(monkeypatch):
         with pytest.raises(ConfigError, match=MAX_MISSED_VARIABLE) as err:
             CanBackend(interface="virtual", channel="x")
         assert bad in str(err.value)
+
+
+def test_a_late_reply_in_the_next_window_is_replaced_by_the_fresh_one(rig):
+    # A stall makes puck 4 answer request k 24 ms late, inside window k+1 (paced at
+    # 20 ms, deadline 10 ms), just before its answer to request k+1 (6 ms late):
+    # the backend must take the second, or J4 reads one period old.
+    pace, velocity = 0.02, 0.5
+    r = rig(reply_timeout=0.010)
+    r.backend.open()
+    v = np.zeros(N_JOINTS)
+    v[3] = velocity
+    r.arm.place(HOME, v)
+
+    def paced_tick() -> None:
+        start = time.monotonic()
+        assert tick(r.backend) is Status.OK
+        time.sleep(max(0.0, pace - (time.monotonic() - start)))
+
+    for _ in range(3):
+        paced_tick()
+    r.wam.delay_replies(4, 0.024)
+    paced_tick()
+    assert r.backend.stats.missed_replies == 1
+    r.wam.delay_replies(4, 0.006)
+    state = r.backend.read()
+    assert r.backend.fault is None and r.backend.stats.duplicate_replies == 0
+    q_true = HOME[3] + velocity * (state.t - r.arm._t0)
+    # fresh: within a few ms of motion of the request; the old reply is 20 ms behind
+    assert abs(state.q[3] - q_true) < velocity * 0.006, (state.q[3] - q_true) / velocity
+    assert r.backend.stats.late_replies >= 1

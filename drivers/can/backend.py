@@ -49,6 +49,13 @@ mix of a fresh and a stale count is no position the arm ever had). A joint
 not sampled keeps its last q and dq, and its next sample is differenced
 against that last one over the real time between their requests
 (``dt = t_k - t_last``), so one missed reply neither jumps q nor spikes dq.
+A puck that missed a window may answer that request late, inside the next
+window and before its answer to the new request (replies are not numbered,
+but a puck answers in order): its first reply there is then only *maybe*
+fresh, and the window stays open, up to the deadline, for a second one, which
+replaces it. Taking the old reply as new (as before) made a one-period-old
+sample followed by a two-period jump: a dip and an overshoot of dq, and
+torque-rate trips of the PD loop on J2 (5315 and 5567 N m/s, limit 5000).
 
 Faults (never raised from ``read``/``write``: :attr:`fault` is set, torques are
 zeroed and the pucks are put to IDLE at once, the call returns ERROR):
@@ -371,6 +378,10 @@ class CanBackend(Backend):
         self._have_counts = np.zeros(N_JOINTS, dtype=bool)
         self._missed = np.zeros(N_JOINTS, dtype=np.int64)
         self._late_seen = np.zeros(N_JOINTS, dtype=bool)
+        #: missed the last window, its late reply not seen yet / this window's
+        #: reply may be that late one (see "Missing replies" in the module docstring)
+        self._in_flight = np.zeros(N_JOINTS, dtype=bool)
+        self._maybe_old = np.zeros(N_JOINTS, dtype=bool)
         self._ticks = 0
         self._t_request = 0.0
         self._error_frames_seen = 0
@@ -506,10 +517,26 @@ class CanBackend(Backend):
         if not self._cycle_open:
             self.stats.late_replies += 1
             self._late_seen[joint] = True
+            self._in_flight[joint] = False    # the late reply is in: the next one is fresh
             return
         if self._fresh[joint]:
-            self.stats.duplicate_replies += 1
+            if not self._maybe_old[joint]:
+                self.stats.duplicate_replies += 1
+                return
+            # a second reply in one window: the first answered the previous request
+            self._maybe_old[joint] = False
+            self.stats.late_replies += 1
+            self._take_counts(joint, data)
             return
+        self._take_counts(joint, data)
+        if self._in_flight[joint]:           # may be the previous request's late reply
+            self._in_flight[joint] = False
+            self._maybe_old[joint] = True
+        self._fresh[joint] = True
+        self._n_fresh += 1
+        self.stats.position_replies += 1
+
+    def _take_counts(self, joint: int, data: bytes | bytearray) -> None:
         raw = p.decode_position(data)
         if self._have_counts[joint]:
             # unwrap: the wire carries counts modulo 2**22
@@ -519,9 +546,6 @@ class CanBackend(Backend):
             self._have_counts[joint] = True
         if len(data) == p.COMBINED_POSITION_LENGTH:
             self._joint_counts[joint] = p.decode_position(data, 3)
-        self._fresh[joint] = True
-        self._n_fresh += 1
-        self.stats.position_replies += 1
 
     def _on_property(self, source: int, data: bytes | bytearray) -> None:
         try:
@@ -912,6 +936,7 @@ class CanBackend(Backend):
     def _position_cycle(self, timeout: float) -> bool:
         """GET P to group 4 and collect the replies; True when all 7 arrived."""
         self._fresh[:] = False
+        self._maybe_old[:] = False
         self._n_fresh = 0
         self._cycle_open = True
         t_request = time.monotonic()
@@ -919,8 +944,11 @@ class CanBackend(Backend):
         if sent and self._get_mode is not None and self._ticks % self.safety_poll_ticks == 0:
             self._send_message(self._get_mode)
         if sent:
-            self._wait(lambda: self._n_fresh == N_JOINTS, t_request + timeout)
+            self._wait(lambda: self._n_fresh == N_JOINTS and not self._maybe_old.any(),
+                       t_request + timeout)
         self._cycle_open = False
+        # whose reply to this request may still come: the missing, and the maybe-old
+        np.logical_or(~self._fresh, self._maybe_old, out=self._in_flight)
         self._ticks += 1
         self.stats.cycles += 1
         self._t_request = t_request
