@@ -404,3 +404,78 @@ def opened_backend():
     wam.stop()
     for bus in buses:
         bus.shutdown()
+
+
+@pytest.mark.parametrize("silent_puck, coupled", [(3, (1, 2)), (6, (4, 5)), (4, (3,))])
+def test_a_missed_reply_holds_the_joints_of_that_motor_and_nothing_else(rig, silent_puck, coupled):
+    # The arm moves, so every fresh sample differs from the last: a joint whose
+    # differential lost a motor's reply must keep its last q and dq (a mix of a
+    # fresh and a stale count is no pose the arm had), every other joint moves on.
+    rng = np.random.default_rng(silent_puck)
+    r = rig()
+    r.backend.open()
+    velocity = rng.choice([-1.0, 1.0], N_JOINTS) * rng.uniform(0.3, 0.6, N_JOINTS)
+    r.arm.place(HOME, velocity)
+    for _ in range(20):
+        state = r.backend.read()
+        time.sleep(0.002)
+    q_before, dq_before = state.q.copy(), state.dq.copy()
+    r.wam.silence(silent_puck)
+    state = r.backend.read()
+    r.wam.silence(silent_puck, False)
+    held = np.zeros(N_JOINTS, dtype=bool)
+    held[list(coupled)] = True
+    assert r.backend.stats.missed_replies == 1 and r.backend.fault is None
+    np.testing.assert_array_equal(state.q[held], q_before[held])
+    np.testing.assert_array_equal(state.dq[held], dq_before[held])
+    assert np.all(state.q[~held] != q_before[~held])
+    # the next sample is differenced over the real time since the last one
+    for _ in range(3):
+        time.sleep(0.002)
+        state = r.backend.read()
+    np.testing.assert_allclose(state.dq, velocity, rtol=0.2, atol=0.05)
+
+
+def test_max_missed_comes_from_the_argument_or_the_environment(monkeypatch):
+    from drivers.can.backend import DEFAULT_MAX_MISSED, MAX_MISSED_VARIABLE
+    from wamctl.errors import ConfigError
+    monkeypatch.delenv(MAX_MISSED_VARIABLE, raising=False)
+    assert CanBackend(interface="virtual", channel="x").max_missed == DEFAULT_MAX_MISSED == 2
+    monkeypatch.setenv(MAX_MISSED_VARIABLE, "5")
+    assert CanBackend(interface="virtual", channel="x").max_missed == 5
+    assert CanBackend(interface="virtual", channel="x", max_missed=3).max_missed == 3
+    for bad in ("0", "two", "-1"):
+        monkeypatch.setenv(MAX_MISSED_VARIABLE, bad)
+        with pytest.raises(ConfigError, match=MAX_MISSED_VARIABLE) as err:
+            CanBackend(interface="virtual", channel="x")
+        assert bad in str(err.value)
+
+
+def test_a_late_reply_in_the_next_window_is_replaced_by_the_fresh_one(rig):
+    # A stall makes puck 4 answer request k 24 ms late, inside window k+1 (paced at
+    # 20 ms, deadline 10 ms), just before its answer to request k+1 (6 ms late):
+    # the backend must take the second, or J4 reads one period old.
+    pace, velocity = 0.02, 0.5
+    r = rig(reply_timeout=0.010)
+    r.backend.open()
+    v = np.zeros(N_JOINTS)
+    v[3] = velocity
+    r.arm.place(HOME, v)
+
+    def paced_tick() -> None:
+        start = time.monotonic()
+        assert tick(r.backend) is Status.OK
+        time.sleep(max(0.0, pace - (time.monotonic() - start)))
+
+    for _ in range(3):
+        paced_tick()
+    r.wam.delay_replies(4, 0.024)
+    paced_tick()
+    assert r.backend.stats.missed_replies == 1
+    r.wam.delay_replies(4, 0.006)
+    state = r.backend.read()
+    assert r.backend.fault is None and r.backend.stats.duplicate_replies == 0
+    q_true = HOME[3] + velocity * (state.t - r.arm._t0)
+    # fresh: within a few ms of motion of the request; the old reply is 20 ms behind
+    assert abs(state.q[3] - q_true) < velocity * 0.006, (state.q[3] - q_true) / velocity
+    assert r.backend.stats.late_replies >= 1

@@ -43,6 +43,20 @@ request times, filtered by a first-order low-pass ``omega / (s + omega)``
 
     dq_k = dq_{k-1} + (1 - exp(-omega dt)) (v_k - dq_{k-1})
 
+Missing replies: a joint is sampled in a tick only when every motor of its
+differential answered (J2/J3 share motors 2 and 3, J5/J6 motors 5 and 6; a
+mix of a fresh and a stale count is no position the arm ever had). A joint
+not sampled keeps its last q and dq, and its next sample is differenced
+against that last one over the real time between their requests
+(``dt = t_k - t_last``), so one missed reply neither jumps q nor spikes dq.
+A puck that missed a window may answer that request late, inside the next
+window and before its answer to the new request (replies are not numbered,
+but a puck answers in order): its first reply there is then only *maybe*
+fresh, and the window stays open, up to the deadline, for a second one, which
+replaces it. Taking the old reply as new (as before) made a one-period-old
+sample followed by a two-period jump: a dip and an overshoot of dq, and
+torque-rate trips of the PD loop on J2 (5315 and 5567 N m/s, limit 5000).
+
 Faults (never raised from ``read``/``write``: :attr:`fault` is set, torques are
 zeroed and the pucks are put to IDLE at once, the call returns ERROR):
 
@@ -96,6 +110,10 @@ from .ball_udp import BallPositionSource
 #: 7-DOF exchange needs ~0.85 ms of a 1 Mbit/s bus (WAM manual), so half of a
 #: 2 ms period leaves the rest for the controller.
 REPLY_TIMEOUT_FRACTION = 0.5
+#: Consecutive missed replies of one puck that make a fault, and the
+#: environment variable that may raise it (see ``CanBackend(max_missed=)``).
+DEFAULT_MAX_MISSED = 2
+MAX_MISSED_VARIABLE = "WAMCTL_CAN_MAX_MISSED"
 #: Most frames taken from the receive queue without waiting, per drain or after
 #: a deadline: a full 1 Mbit/s bus carries ~15 frames per 2 ms tick, so this
 #: only bites when something floods the bus (which must not stall the loop).
@@ -246,6 +264,21 @@ def refuse_network_interfaces(interface: str | None, channel: Any = None) -> Non
             source="--interface", value=resolved)
 
 
+def _environment_max_missed() -> int:
+    """``WAMCTL_CAN_MAX_MISSED`` (an int >= 1) or :data:`DEFAULT_MAX_MISSED`."""
+    text = os.environ.get(MAX_MISSED_VARIABLE)
+    if text is None or not text.strip():
+        return DEFAULT_MAX_MISSED
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if value < 1:
+        raise ConfigError("must be an integer >= 1 (missed position replies that make a fault)",
+                          source=MAX_MISSED_VARIABLE, field="max_missed", value=text)
+    return value
+
+
 class CanBackend(Backend):
     """A Barrett WAM (7 joint pucks + safety puck) on a python-can bus.
 
@@ -266,8 +299,12 @@ class CanBackend(Backend):
     reply_timeout : float, optional
         Deadline for the position replies after the request [s]
         (default ``REPLY_TIMEOUT_FRACTION * period`` = ``period / 2``).
-    max_missed : int
-        Consecutive missing replies of one puck that make a fault (default 2).
+    max_missed : int, optional
+        Consecutive missing replies of one puck that make a fault (default 2,
+        or the environment's ``WAMCTL_CAN_MAX_MISSED``, as python-can reads
+        ``CAN_CONFIG``: for a host that cannot be kept free of multi-period
+        stalls, e.g. an emulator on a shared VM. A real arm's host should not
+        need it: N missed ticks are N periods of the arm uncontrolled).
     safety_poll_ticks : int
         Ask the safety puck's MODE every this many ticks (default 1, so a
         Shift-idle is seen within 2 ticks; it adds 2 short frames per tick,
@@ -312,7 +349,7 @@ class CanBackend(Backend):
     def __init__(self, interface: str | None = None, channel: Any = None, bitrate: int | None = None,
                  ball_udp: str | None = None, period: float = 0.002, *,
                  bus: can.BusABC | None = None, reply_timeout: float | None = None,
-                 max_missed: int = 2, safety_poll_ticks: int = 1,
+                 max_missed: int | None = None, safety_poll_ticks: int = 1,
                  velocity_fault: float = DEFAULT_VELOCITY_FAULT,
                  torque_fault: float = DEFAULT_TORQUE_FAULT, zeroing: str = "prompt",
                  home: np.ndarray = HOME, transmission: p.Transmission = p.WAM7_TRANSMISSION,
@@ -324,6 +361,8 @@ class CanBackend(Backend):
         super().__init__(period)
         if zeroing not in ZEROING_POLICIES:
             raise ValueError(f"zeroing must be one of {ZEROING_POLICIES}, got {zeroing!r}")
+        if max_missed is None:
+            max_missed = _environment_max_missed()
         if max_missed < 1 or safety_poll_ticks < 1:
             raise ValueError(f"max_missed and safety_poll_ticks must be >= 1, got "
                              f"{max_missed} and {safety_poll_ticks}")
@@ -372,6 +411,10 @@ class CanBackend(Backend):
         self._have_counts = np.zeros(N_JOINTS, dtype=bool)
         self._missed = np.zeros(N_JOINTS, dtype=np.int64)
         self._late_seen = np.zeros(N_JOINTS, dtype=bool)
+        #: missed the last window, its late reply not seen yet / this window's
+        #: reply may be that late one (see "Missing replies" in the module docstring)
+        self._in_flight = np.zeros(N_JOINTS, dtype=bool)
+        self._maybe_old = np.zeros(N_JOINTS, dtype=bool)
         self._ticks = 0
         self._t_request = 0.0
         self._error_frames_seen = 0
@@ -389,6 +432,8 @@ class CanBackend(Backend):
         self._q_sample = np.zeros(N_JOINTS)
         self._t_sample = np.zeros(N_JOINTS)
         self._velocity_primed = np.zeros(N_JOINTS, dtype=bool)
+        #: [j, m]: joint j's position depends on motor m
+        self._joint_motors = np.abs(self.transmission.m2jp) > 0.0
 
     # ---------------------------------------------------------------------- bus
     def _make_bus(self) -> can.BusABC:
@@ -506,10 +551,26 @@ class CanBackend(Backend):
         if not self._cycle_open:
             self.stats.late_replies += 1
             self._late_seen[joint] = True
+            self._in_flight[joint] = False    # the late reply is in: the next one is fresh
             return
         if self._fresh[joint]:
-            self.stats.duplicate_replies += 1
+            if not self._maybe_old[joint]:
+                self.stats.duplicate_replies += 1
+                return
+            # a second reply in one window: the first answered the previous request
+            self._maybe_old[joint] = False
+            self.stats.late_replies += 1
+            self._take_counts(joint, data)
             return
+        self._take_counts(joint, data)
+        if self._in_flight[joint]:           # may be the previous request's late reply
+            self._in_flight[joint] = False
+            self._maybe_old[joint] = True
+        self._fresh[joint] = True
+        self._n_fresh += 1
+        self.stats.position_replies += 1
+
+    def _take_counts(self, joint: int, data: bytes | bytearray) -> None:
         raw = p.decode_position(data)
         if self._have_counts[joint]:
             # unwrap: the wire carries counts modulo 2**22
@@ -519,9 +580,6 @@ class CanBackend(Backend):
             self._have_counts[joint] = True
         if len(data) == p.COMBINED_POSITION_LENGTH:
             self._joint_counts[joint] = p.decode_position(data, 3)
-        self._fresh[joint] = True
-        self._n_fresh += 1
-        self.stats.position_replies += 1
 
     def _on_property(self, source: int, data: bytes | bytearray) -> None:
         try:
@@ -912,6 +970,7 @@ class CanBackend(Backend):
     def _position_cycle(self, timeout: float) -> bool:
         """GET P to group 4 and collect the replies; True when all 7 arrived."""
         self._fresh[:] = False
+        self._maybe_old[:] = False
         self._n_fresh = 0
         self._cycle_open = True
         t_request = time.monotonic()
@@ -919,8 +978,11 @@ class CanBackend(Backend):
         if sent and self._get_mode is not None and self._ticks % self.safety_poll_ticks == 0:
             self._send_message(self._get_mode)
         if sent:
-            self._wait(lambda: self._n_fresh == N_JOINTS, t_request + timeout)
+            self._wait(lambda: self._n_fresh == N_JOINTS and not self._maybe_old.any(),
+                       t_request + timeout)
         self._cycle_open = False
+        # whose reply to this request may still come: the missing, and the maybe-old
+        np.logical_or(~self._fresh, self._maybe_old, out=self._in_flight)
         self._ticks += 1
         self.stats.cycles += 1
         self._t_request = t_request
@@ -977,10 +1039,14 @@ class CanBackend(Backend):
                                       f"puck's power and cable", worst)
 
     def _update_state(self, t: float) -> None:
+        """q and dq from this tick's counts; see "Missing replies" in the module docstring."""
         state = self._state
         theta_m = self._counts * self._rad_per_count
         q = self.transmission.m2jp @ theta_m
-        fresh = self._fresh & self._have_counts
+        # q_j mixes the motors of its differential (J2/J3, J5/J6): it is a
+        # sample of this tick only if every one of them answered
+        motor_fresh = self._fresh & self._have_counts
+        fresh = ~np.any(self._joint_motors & ~motor_fresh, axis=1)
         dt = t - self._t_sample
         update = fresh & self._velocity_primed & (dt > 0.0)
         if update.any():
@@ -992,7 +1058,7 @@ class CanBackend(Backend):
         newly = fresh & ~self._velocity_primed
         state.dq[newly] = 0.0
         self._velocity_primed |= fresh
-        state.q[:] = q
+        state.q[fresh] = q[fresh]        # a stale joint keeps its last sample
         state.t = t
 
     def write(self, tau: np.ndarray) -> Status:
