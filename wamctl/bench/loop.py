@@ -36,7 +36,7 @@ from rich.table import Table
 
 from .. import robot
 from ..backend import JointState
-from ..cli.common import add_backend_arguments, backend_options, positive_float
+from ..cli.common import add_backend_arguments, backend_options, number_in, positive_float
 from ..controllers import JointTracking, TrajectoryReference
 from ..dynamics import ArmDynamics
 from ..errors import ConfigError
@@ -97,15 +97,8 @@ def tracking_error(log: Any, period: float) -> float:
     return float(np.abs(ref.q[skip:] - log.q[skip:log.n]).max())
 
 
-def fifo_priority(text: str) -> int:
-    """``--priority``: an integer in 1..99."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if not 1 <= value <= 99:
-        raise argparse.ArgumentTypeError(f"must be in 1..99, got {value}")
-    return value
+#: ``--priority``: a SCHED_FIFO priority in 1..99.
+fifo_priority = number_in(int, 1, 99)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -7,38 +7,50 @@ and then python-can's own config files, in python-can's precedence order.
 from __future__ import annotations
 
 import argparse
+import math
+from collections.abc import Callable
 from typing import Any
 
 from ..backend import BACKENDS
 from ..errors import ConfigError
 
 
-def positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text}")
-    return value
+def number_in(kind: type[int] | type[float], low: float | None = None, high: float | None = None,
+              *, low_open: bool = False, unit: str = "") -> Callable[[str], Any]:
+    """An argparse ``type=`` that parses a finite ``kind`` in ``[low, high]``.
+
+    ``low_open`` makes the lower bound exclusive (``> low``). The error names the
+    value and the range, and argparse adds the option's name.
+    """
+    name = "an integer" if kind is int else "a number"
+    low_text = "" if low is None else (f"> {low:g}" if low_open else f">= {low:g}")
+    high_text = "" if high is None else f"<= {high:g}"
+    bounds = " and ".join(t for t in (low_text, high_text) if t)
+    suffix = f" {unit}" if unit else ""
+    what = "an integer" if kind is int else "a finite number"
+
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not {name}: {text!r}") from None
+        ok = math.isfinite(value)
+        ok = ok and (low is None or (value > low if low_open else value >= low))
+        ok = ok and (high is None or value <= high)
+        if not ok:
+            raise argparse.ArgumentTypeError(f"must be {what} {bounds}{suffix}, got {text}")
+        return value
+
+    parse.__name__ = f"{kind.__name__}_in_range"   # argparse shows it in some errors
+    return parse
 
 
-def positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
-
-
-def period_seconds(text: str) -> float:
-    """A control period in seconds, 0.0005 .. 0.02 (2 kHz .. 50 Hz)."""
-    value = positive_float(text)
-    if not 0.0005 <= value <= 0.02:
-        raise argparse.ArgumentTypeError(f"period must be in [0.0005, 0.02] s, got {text}")
-    return value
+#: ``> 0``, finite.
+positive_float = number_in(float, 0.0, low_open=True)
+#: ``>= 1``.
+positive_int = number_in(int, 1)
+#: A control period in seconds, 0.0005 .. 0.02 (2 kHz .. 50 Hz).
+period_seconds = number_in(float, 0.0005, 0.02, unit="s")
 
 
 def add_backend_arguments(parser: argparse.ArgumentParser, *, realtime_default: bool = False) -> None:

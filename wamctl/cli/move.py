@@ -24,26 +24,13 @@ from rich.table import Table
 from .. import robot
 from ..backend import create_backend
 from ..errors import ConfigError
-from .common import add_backend_arguments, backend_options, positive_float
+from .common import add_backend_arguments, backend_options, number_in
 
 
-def speed_factor(text: str) -> float:
-    """``--speed``: a number in (0, 1]."""
-    value = positive_float(text)
-    if value > 1.0:
-        raise argparse.ArgumentTypeError(f"must be in (0, 1], got {text}")
-    return value
-
-
-def seconds_at_least_zero(text: str) -> float:
-    """``--settle``: a finite number of seconds >= 0."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (value >= 0 and value != float("inf")):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds >= 0, got {text}")
-    return value
+#: ``--speed``: a number in (0, 1].
+speed_factor = number_in(float, 0.0, 1.0, low_open=True)
+#: ``--settle``: a finite number of seconds >= 0.
+seconds_at_least_zero = number_in(float, 0.0, unit="s")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
