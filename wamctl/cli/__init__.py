@@ -16,7 +16,7 @@ import importlib
 import sys
 from collections.abc import Sequence
 
-from ..errors import ConfigError, SafetyFault, WamError
+from ..errors import ConfigError, RunDirectoryError, SafetyFault, WamError
 
 #: Sub-command modules, in the order ``--help`` lists them.
 COMMANDS = (
@@ -62,7 +62,7 @@ def report_error(err: BaseException) -> int:
 
     Raises ``err`` again if it is not one the command line handles (a bug).
     """
-    if isinstance(err, ConfigError):
+    if isinstance(err, (ConfigError, RunDirectoryError)):  # bad input: a file, field, value
         print(f"wamctl: error: {err}", file=sys.stderr)
         return 2
     if isinstance(err, SafetyFault):

@@ -157,14 +157,6 @@ def build(config: dict[str, Any], source: str = "config.json", view: bool = Fals
 
 # -- the command ---------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except RunDirectoryError as err:
-        print(f"wamctl learn: error: {err}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
     from ..episodes import PLOT_FILE, EpisodeManager, RichProgress, plot_returns
     from ..store import RunStore
 

@@ -153,14 +153,6 @@ class FrameGrabber:
 
 # -- the command ------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except RunDirectoryError as err:
-        print(f"wamctl play: error: {err}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
     from ..backend import create_backend
 
     if (args.view or args.video) and args.backend != "sim":
