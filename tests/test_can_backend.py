@@ -16,7 +16,7 @@ from drivers.can import protocol as p
 from drivers.can.backend import CAN_ERR_ACK, CanStatistics
 from drivers.can.virtual_wam import JOINT_ENCODER_COUNTS
 from wamctl.backend import Status, create_backend
-from wamctl.errors import CommunicationError
+from wamctl.errors import BackendError, CommunicationError
 from wamctl.robot import HOME, JOINT_LOWER, JOINT_UPPER, N_JOINTS
 
 #: Generous deadlines: the machine is shared and the emulator is a Python thread;
@@ -305,10 +305,49 @@ def test_reactivation_after_shift_idle(rig):
     r = fault_rig(rig)
     r.wam.press("idle")
     ticks_to_fault(r.backend)
-    r.backend.deactivate()
-    activate(r)
-    assert r.backend.fault is None
+    r.backend.idle()
+    r.wam.auto_activate = 0.01       # the operator presses Shift+Activate again
+    r.backend.activate()
+    assert r.backend.fault is None and r.wam.stats.auto_activations >= 1
     assert tick(r.backend, np.ones(N_JOINTS)) is Status.OK
+
+
+@pytest.mark.parametrize("how", ["backend_fault", "loop_idle"])
+def test_after_a_fault_only_the_operator_can_reactivate(rig, how):
+    """A fault demotes the safety puck to Shift-idle: no program can drive the arm
+    again (the firmware ignores promotions) until Shift+Activate is pressed."""
+    r = fault_rig(rig, activate_timeout=0.3)
+    if how == "backend_fault":
+        r.wam.silence(4)
+        ticks_to_fault(r.backend)
+        r.wam.silence(4, False)
+    else:                              # what the loop calls on a limit violation
+        tick(r.backend)
+    r.backend.idle()
+    assert wait_for(lambda: r.wam.safety.mode is p.SafetyMode.IDLE), r.wam.safety.mode
+    with pytest.raises(BackendError, match="not activated"):
+        r.backend.activate()
+    assert r.wam.safety.mode is p.SafetyMode.IDLE and torques_stopped(r.wam)
+    r.wam.press("activate")
+    r.backend.activate()
+    assert tick(r.backend, np.ones(N_JOINTS)) is Status.OK
+
+
+def test_a_clean_deactivate_leaves_the_safety_state_alone(rig):
+    r = fault_rig(rig)
+    r.backend.deactivate()
+    time.sleep(0.02)
+    assert r.wam.safety.mode is p.SafetyMode.ACTIVE
+    r.backend.activate()                # no operator needed between two clean runs
+    assert tick(r.backend) is Status.OK
+
+
+def test_the_emulated_operator_never_answers_an_estop(rig):
+    r = fault_rig(rig)
+    r.wam.auto_activate = 0.0
+    r.wam.press("estop")
+    time.sleep(0.05)
+    assert r.wam.safety.mode is p.SafetyMode.ESTOP and r.wam.stats.auto_activations == 0
 
 
 def test_the_safety_puck_idles_on_excess_torque(rig):

@@ -26,6 +26,13 @@ safety module itself keeps the motors off unless it is active).
 does the same and shuts the bus down (unless it was passed in). After an
 E-stop the pucks reset: close and open again.
 
+After a fault the safety puck is *demoted* to Shift-idle as well (``idle()``,
+which the control loop calls on every fault, and every backend fault below):
+software can only demote the safety state, never promote it, so the arm
+cannot be driven again until the operator has looked at it and pressed
+Shift+Activate (the next ``activate()`` waits for that). A plain
+``deactivate()`` at the end of a clean run leaves the safety state alone.
+
 One control tick (``read`` then ``write``)::
 
     read:  drain frames that arrived between ticks (late replies, the safety
@@ -58,7 +65,8 @@ sample followed by a two-period jump: a dip and an overshoot of dq, and
 torque-rate trips of the PD loop on J2 (5315 and 5567 N m/s, limit 5000).
 
 Faults (never raised from ``read``/``write``: :attr:`fault` is set, torques are
-zeroed and the pucks are put to IDLE at once, the call returns ERROR):
+zeroed, the pucks are put to IDLE and the safety puck demoted to Shift-idle at
+once, the call returns ERROR):
 
 =================  ====================================================  =========
 kind               cause                                                 detected
@@ -642,6 +650,7 @@ class CanBackend(Backend):
             return self.fault is not None
         self.fault, self._pending_fault = self._pending_fault, None
         self._stop_torques()
+        self._demote_safety()
         return True
 
     def _stop_torques(self) -> None:
@@ -652,6 +661,28 @@ class CanBackend(Backend):
             self._send_quietly(can_id, p.pack_torques([0, 0, 0, 0], self._t_prop))
         self._send_quietly(p.encode_id(p.HOST_ID, p.Group.WAM, to_group=True),
                            p.encode_set(self._mode_prop, p.MotorMode.IDLE))
+
+    def _demote_safety(self) -> None:
+        """SET MODE = Shift-idle on the safety puck (best effort; never raises).
+
+        Only the operator's Shift+Activate brings the arm back: the firmware
+        ignores software promotions, so a fault cannot be undone by a program.
+        """
+        if self._bus is None or self._safety_mode_prop is None:
+            return
+        self._send_quietly(p.encode_id(p.HOST_ID, p.SAFETY_PUCK_ID),
+                           p.encode_set(self._safety_mode_prop, p.SafetyMode.IDLE))
+
+    def idle(self) -> None:
+        """Safe stop after a fault: zero torques, pucks IDLE, safety puck to Shift-idle.
+
+        The loop calls this on every fault; the next :meth:`activate` then
+        waits for the operator's Shift+Activate.
+        """
+        if self._lifecycle is Lifecycle.ACTIVE:
+            self._stop_torques()
+            self._demote_safety()
+        self.deactivate()
 
     def _send_quietly(self, can_id: int, data: bytes) -> None:
         try:

@@ -22,6 +22,11 @@ What it emulates
   limits are stored but not enforced here.
 * Faults on demand: :meth:`silence`, :meth:`delay_replies`, :meth:`send_garbage`,
   :meth:`send_error_frame`, :meth:`bus_off`.
+* An optional operator (``auto_activate``): when the WAM has fallen from
+  Shift-activate to Shift-idle (a host's fault demotes it, or the torque
+  limit), he presses Shift+Activate ``auto_activate`` seconds later, as the
+  person at the pendant does between rollouts once he has looked at the arm.
+  Never after an E-stop: that needs a human (and the host to reopen).
 
 Physics
 -------
@@ -428,6 +433,7 @@ class EmulatorStatistics:
     send_failures: int = 0
     garbage_sent: int = 0
     steps: int = 0
+    auto_activations: int = 0
     physics_error: str | None = None
 
 
@@ -461,6 +467,9 @@ class VirtualWam:
         when the scene has a ball.
     ipnm, cts : sequences of 7 int, optional
         Per-puck IPNM and CTS.
+    auto_activate : float, optional
+        Seconds after a fall from Shift-activate to Shift-idle at which the
+        emulated operator presses Shift+Activate (None: nobody does).
     """
 
     def __init__(self, bus: can.BusABC, physics: ArmPhysics, *, pacing: str = "torque",
@@ -469,9 +478,14 @@ class VirtualWam:
                  motor_firmware: int = DEFAULT_MOTOR_FIRMWARE,
                  safety_firmware: int = DEFAULT_SAFETY_FIRMWARE, joint_encoders: bool = False,
                  ball_udp: str | None = None, ipnm: tuple[int, ...] = DEFAULT_IPNM,
-                 cts: tuple[int, ...] | None = None) -> None:
+                 cts: tuple[int, ...] | None = None, auto_activate: float | None = None) -> None:
         if pacing not in ("torque", "clock"):
             raise ValueError(f"pacing must be 'torque' or 'clock', got {pacing!r}")
+        if auto_activate is not None and not (math.isfinite(auto_activate) and auto_activate >= 0):
+            raise ValueError(f"auto_activate must be >= 0 s or None, got {auto_activate!r}")
+        self.auto_activate = auto_activate
+        #: monotonic time the WAM fell from Shift-activate to Shift-idle (operator's cue)
+        self._fell_idle_at: float | None = None
         self.bus = bus
         self.physics = physics
         self.pacing = pacing
@@ -548,6 +562,7 @@ class VirtualWam:
                     self._send_due()
                     if self.pacing == "clock":
                         self._step_on_clock()
+                    self._operator()
         except Exception as err:   # noqa: BLE001 - reported through .error, the thread ends
             self.error = err
 
@@ -558,7 +573,20 @@ class VirtualWam:
             due.append(self._scheduled[0][0])
         if self.pacing == "clock":
             due.append(self._next_step)
+        if self._fell_idle_at is not None and self.auto_activate is not None:
+            due.append(self._fell_idle_at + self.auto_activate)
         return max(0.0, min(due) - now)
+
+    def _operator(self) -> None:
+        """The emulated operator re-activates a WAM that fell to Shift-idle (see class doc)."""
+        if self._fell_idle_at is None or self.auto_activate is None:
+            return
+        if self.safety.mode is not p.SafetyMode.IDLE:
+            self._fell_idle_at = None
+        elif time.monotonic() >= self._fell_idle_at + self.auto_activate:
+            self._fell_idle_at = None
+            self.stats.auto_activations += 1
+            self.press(PendantButton.ACTIVATE)
 
     # -- the pendant and faults (thread-safe) --------------------------------------------
     def press(self, button: PendantButton | str) -> p.SafetyMode:
@@ -572,11 +600,14 @@ class VirtualWam:
         with self._lock:
             safety = self.safety
             if button is PendantButton.ESTOP:
+                self._fell_idle_at = None
                 safety.mode = p.SafetyMode.ESTOP
                 for puck in self.pucks.values():
                     puck.powered, puck.status, puck.mode, puck.torque = False, p.PuckStatus.RESET, \
                         p.MotorMode.IDLE, 0
             elif button is PendantButton.IDLE:
+                if safety.mode is p.SafetyMode.ACTIVE:
+                    self._fell_idle_at = time.monotonic()
                 safety.mode = p.SafetyMode.IDLE
                 for puck in self.pucks.values():
                     puck.powered = True

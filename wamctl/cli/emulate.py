@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..errors import ConfigError
-from .common import add_can_arguments, period_seconds, positive_float
+from .common import add_can_arguments, non_negative_float, period_seconds, positive_float
 
 #: Keys of the pendant on a terminal.
 PENDANT_KEYS = {"e": "estop", "i": "idle", "a": "activate", "s": "status", "q": "quit"}
@@ -105,7 +105,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "emulate", help="a virtual WAM on a CAN bus (pucks + safety puck, MuJoCo physics)",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    add_can_arguments(parser)
+    add_can_arguments(parser, host=False)
     group = parser.add_argument_group("emulation")
     group.add_argument("--scene", default=None,
                        help="scene: a name (stand = default, ballcup), module:callable or an MJCF file")
@@ -121,6 +121,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     group.add_argument("--awake", action="store_true", help="start with the pucks READY, not in RESET")
     group.add_argument("--activate", action="store_true",
                        help="press Shift+Activate at start (for unattended runs)")
+    group.add_argument("--auto-activate", type=non_negative_float, default=None, metavar="SECONDS",
+                       help="emulate the operator between rollouts: SECONDS after the WAM fell to "
+                            "Shift-idle (the host demotes it on every fault), press Shift+Activate; "
+                            "never after an E-stop (default: nobody presses)")
     group.add_argument("--motor-firmware", type=int, default=None, metavar="VERS",
                        help="motor puck firmware version (default 200)")
     group.add_argument("--safety-firmware", type=int, default=None, metavar="VERS",
@@ -169,7 +173,8 @@ def run(args: argparse.Namespace) -> int:
                           value=args.scene) from err
     wam_options: dict[str, Any] = dict(pacing=args.pacing, zeroed=args.zeroed, awake=args.awake,
                                        joint_encoders=args.joint_encoders,
-                                       ball_udp=getattr(args, "ball_udp", None))
+                                       ball_udp=getattr(args, "ball_udp", None),
+                                       auto_activate=args.auto_activate)
     if args.motor_firmware is not None:
         wam_options["motor_firmware"] = args.motor_firmware
     if args.safety_firmware is not None:
@@ -180,7 +185,8 @@ def run(args: argparse.Namespace) -> int:
     _say(f"virtual WAM on {where}: pucks 1-7 + safety puck 10, {args.pacing} pacing, scene "
          f"{args.scene or 'stand'}, {'zeroed' if args.zeroed else 'not zeroed'}, pucks "
          f"{'ready' if args.awake else 'in reset'}"
-         f"{', assistant steadies the ball' if physics.assistant is not None else ''}")
+         f"{', assistant steadies the ball' if physics.assistant is not None else ''}"
+         f"{'' if args.auto_activate is None else f', operator re-activates after {args.auto_activate:g} s'}")
     if interface == "virtual":
         _say("note: the 'virtual' interface reaches only this process; use socketcan/vcan0 "
              "to talk to another program")
