@@ -8,7 +8,8 @@ from tasks.ballcup import DEFAULT_DEMO
 from tasks.ballcup.episode import BallCupEpisode, EpisodeSettings, simulated_episode
 from tasks.ballcup.scene import BallCupConfig, build_spec
 from wamctl import robot
-from wamctl.backend import Backend, create_backend
+from wamctl.backend import Backend, BackendFault, create_backend
+from wamctl.dynamics import ArmDynamics
 from wamctl.dmp import DMP
 from wamctl.episodes import EpisodeManager
 from wamctl.errors import BackendError
@@ -135,12 +136,92 @@ def test_hardware_start_moves_to_y0_and_waits_for_a_still_ball():
         runner = BallCupEpisode(robot_like, dmp)
         info = runner.go_to_start()
         assert info["start"] == "move" and info["settle_s"] >= 0.5
-        # within the PD sag of the cup and ball, which the arm-only feed-forward omits
-        np.testing.assert_allclose(robot_like.read().q, dmp.y0, atol=0.015)
+        # the hold's integral took up the cup and ball, which the arm-only
+        # feed-forward omits (a plain PD hold sags ~9 mrad on J6)
+        np.testing.assert_allclose(robot_like.read().q, dmp.y0, atol=runner.settings.start_tolerance)
         impatient = BallCupEpisode(robot_like, dmp, settings=EpisodeSettings(ball_still_speed=1e-9,
                                                                              settle_timeout=0.6))
-        with pytest.raises(BackendError, match="did not come to rest"):
+        with pytest.raises(BackendError, match="did not settle at the start pose.*the ball moving"):
             impatient.go_to_start()
+
+
+def glitch(backend: Backend, when, kind: str = "late_reply") -> list[int]:
+    """Make ``backend.read`` report a ``kind`` fault on the reads ``when(n)`` picks
+    (n counts reads from 1); returns the reads that faulted."""
+    original, count, hits = backend.read, [0], []
+
+    def read():
+        count[0] += 1
+        state = original()
+        if when(count[0]):
+            hits.append(count[0])
+            backend.fault = BackendFault(kind, f"injected {kind}")
+        return state
+
+    backend.read = read
+    return hits
+
+
+def test_a_transient_fault_repeats_the_rollout_with_the_same_parameters(imitation):
+    """A late reply says nothing about θ: the rollout runs again, and (a simulator
+    being deterministic) scores exactly what it scores undisturbed."""
+    ep, _ = simulated_episode()
+    said = []
+    ep.notify = said.append
+    try:
+        hits = glitch(ep.backend, lambda n: n == 400)
+        result = ep.run_episode(ep.dmp.get_params())
+    finally:
+        ep.backend.close()
+    assert hits == [400] and not result.failed
+    (lost,) = result.info["lost_attempts"]
+    assert lost["attempt"] == 1 and lost["phase"] == "movement" and lost["quantity"] == "late_reply"
+    assert len(said) == 1 and "same parameters again" in said[0]
+    np.testing.assert_array_equal(result.rewards, imitation.rewards)
+
+
+def test_a_fault_of_the_motion_is_a_failed_rollout_not_a_retry():
+    ep, _ = simulated_episode()
+    try:
+        glitch(ep.backend, lambda n: n == 400, kind="unstable")
+        result = ep.run_episode(ep.dmp.get_params())
+    finally:
+        ep.backend.close()
+    assert result.failed and result.ret == 0.0 and "lost_attempts" not in result.info
+    assert result.info["fault"]["quantity"] == "unstable"
+
+
+def test_a_rollout_lost_in_every_attempt_stops_the_run():
+    ep, _ = simulated_episode()
+    ep.notify = lambda _: None
+    try:
+        hits = glitch(ep.backend, lambda n: n % 1000 == 0, kind="puck_silent")
+        with pytest.raises(BackendError, match="3 times in a row"):
+            ep.run_episode(ep.dmp.get_params())
+    finally:
+        ep.backend.close()
+    assert len(hits) == EpisodeSettings().attempts
+
+
+def test_the_hold_integral_is_what_brings_the_arm_to_y0():
+    """Cross-check of the hardware start: a plain PD hold of y0 sags by several
+    mrad under the cup and ball; the integral hold ends within the tolerance."""
+    from wamctl.controllers import JointTracking, PoseHold, TrajectoryReference
+    from wamctl.loop import ControlLoop
+
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    with create_backend("sim", scene=build_spec()) as sim:
+        errors = {}
+        for name in ("pd", "pi"):
+            sim.deactivate()
+            sim.reset(dmp.y0)
+            loop = ControlLoop(sim, ArmDynamics())
+            hold = (JointTracking(loop.dynamics, TrajectoryReference(dmp.y0[None, :])) if name == "pd"
+                    else PoseHold(loop.dynamics, dmp.y0))
+            loop.run(hold, 1500).raise_for_fault()       # 3 s
+            errors[name] = float(np.max(np.abs(sim.read().q - dmp.y0)))
+    assert errors["pd"] > 3e-3 and errors["pi"] < 0.5e-3, errors
 
 
 def test_a_backend_without_a_ball_is_refused():

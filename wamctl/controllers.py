@@ -23,6 +23,16 @@ Controllers (n = 7 joints, all vectors shape (7,), gains diagonal):
   ``KP_LIBBARRETT``/``KD_LIBBARRETT`` are in :mod:`wamctl.robot`.
 * :class:`DampingStop`: ``tau = g(q) - K_stop dq`` (what the loop switches to
   on a fault).
+* :class:`PoseHold`: holds one pose with PD plus integral action,
+
+  .. math::
+
+      \\tau = g(q_0) + K_p e + K_d (-\\dot q) + \\mathrm{clip}\\Big(\\sum_k K_i e_k \\Delta t,
+              \\pm \\tau_{i,\\max}\\Big), \\qquad e = q_0 - q,
+
+  so a load the model does not know (a cup, a string and a ball) is
+  compensated and the arm sits *at* ``q_0``, not a few mrad below it: the
+  start of a rollout on the real arm then matches a simulator's exact reset.
 
 A reference has ``reset()`` and ``at(tick) -> (q_d, dq_d, ddq_d)``, returning
 arrays it owns (read, do not keep). :class:`TrajectoryReference` plays back
@@ -199,3 +209,71 @@ class JointTracking:
         tau_out += de
         np.multiply(self.kp, e, out=de)
         tau_out += de
+
+
+class PoseHold:
+    """Hold ``q0`` with gravity feed-forward, PD and a clamped integral (see module doc).
+
+    Parameters
+    ----------
+    dynamics : ArmDynamics
+    q0 : array_like, shape (7,)
+        The pose [rad].
+    kp, kd : array_like, shape (7,), optional
+        [N m/rad], [N m s/rad] (default SL's).
+    integral_time : float
+        T_i [s]: ``K_i = K_p / T_i`` [N m/(rad s)]; the error decays in a few T_i.
+    integral_limit : array_like, shape (7,)
+        Clamp of the integral torque [N m] (anti-windup; default 5 % of the
+        joint's torque limit: enough for an unmodelled tool, never a fight).
+
+    Attributes
+    ----------
+    error : ndarray, shape (7,)
+        Last ``q0 - q`` [rad].
+    integral : ndarray, shape (7,)
+        The integral torque now [N m].
+    keep_integral : bool
+        If True, :meth:`reset` keeps the integral (a hold continued over
+        several loop runs); it is always cleared the first time.
+    """
+
+    def __init__(self, dynamics: ArmDynamics, q0: np.ndarray, kp: np.ndarray | float = robot.KP_SL,
+                 kd: np.ndarray | float = robot.KD_SL, integral_time: float = 0.3,
+                 integral_limit: np.ndarray | float | None = None) -> None:
+        if not integral_time > 0:
+            raise ValueError(f"integral_time must be > 0 s, got {integral_time!r}")
+        self.q0 = np.array(q0, dtype=float).reshape(robot.N_JOINTS)
+        self.kp = _gain("kp", kp)
+        self.kd = _gain("kd", kd)
+        self.ki = self.kp / float(integral_time)
+        self.integral_limit = _gain("integral_limit", 0.05 * robot.TORQUE_LIMIT
+                                    if integral_limit is None else integral_limit)
+        self._gravity = np.array(dynamics.gravity(self.q0))
+        self.error = np.zeros(robot.N_JOINTS)
+        self.integral = np.zeros(robot.N_JOINTS)
+        self._work = np.zeros(robot.N_JOINTS)
+        self._t_last: float | None = None
+        self.keep_integral = False
+
+    def reset(self, state: JointState) -> None:
+        if not self.keep_integral:
+            self.integral[:] = 0.0
+        self._t_last = None
+
+    def update(self, tick: int, state: JointState, tau_out: np.ndarray) -> None:
+        e, work = self.error, self._work
+        np.subtract(self.q0, state.q, out=e)
+        # integrate over the measured time step (a skipped period counts double)
+        dt = 0.0 if self._t_last is None else min(max(state.t - self._t_last, 0.0), 0.05)
+        self._t_last = state.t
+        np.multiply(self.ki, e, out=work)
+        work *= dt
+        self.integral += work
+        np.clip(self.integral, -self.integral_limit, self.integral_limit, out=self.integral)
+        np.copyto(tau_out, self._gravity)
+        np.multiply(self.kp, e, out=work)
+        tau_out += work
+        np.multiply(self.kd, state.dq, out=work)
+        tau_out -= work
+        tau_out += self.integral

@@ -105,6 +105,9 @@ class RunSummary:
         1-based numbers of failed rollouts (faults).
     first_success : int or None
         1-based number of the first successful rollout.
+    lost_attempts : int
+        Attempts stopped by transient faults and run again (not data; see
+        :data:`wamctl.safety.TRANSIENT_FAULTS`).
     """
 
     seed: int | None
@@ -112,10 +115,12 @@ class RunSummary:
     success: list[bool] = field(default_factory=list)
     failed: list[int] = field(default_factory=list)
     first_success: int | None = None
+    lost_attempts: int = 0
 
-    def add(self, ret: float, success: bool, failed: bool) -> None:
+    def add(self, ret: float, success: bool, failed: bool, lost_attempts: int = 0) -> None:
         self.returns.append(float(ret))
         self.success.append(bool(success))
+        self.lost_attempts += int(lost_attempts)
         if failed:
             self.failed.append(len(self.returns))
         if success and self.first_success is None:
@@ -140,6 +145,7 @@ class RunSummary:
         return {"seed": self.seed, "n_rollouts": self.n, "returns": self.returns,
                 "success": self.success, "first_success": self.first_success,
                 "successes": int(sum(self.success)), "failed": self.failed,
+                "lost_attempts": self.lost_attempts,
                 "best_rollout": self.best,
                 "best_return": max(self.returns) if self.returns else None,
                 f"success_rate_last_{RECENT_WINDOW}": self.recent_success_rate()}
@@ -151,7 +157,9 @@ class RunSummary:
         recent = "" if rate is None else (f"; success rate of the last {min(RECENT_WINDOW, self.n)}: "
                                           f"{100 * rate:.0f} %")
         failed = f"; {len(self.failed)} failed (faults)" if self.failed else ""
-        return first + recent + failed
+        lost = (f"; {self.lost_attempts} attempt(s) lost to transient faults and repeated"
+                if self.lost_attempts else "")
+        return first + recent + failed + lost
 
 
 class EpisodeManager:
@@ -209,7 +217,7 @@ class EpisodeManager:
             self.learner.tell(sample, told)
             meta = record.meta
             self.summary.add(float(np.sum(record.rewards)), bool(meta.get("success", False)),
-                             bool(meta.get("failed", False)))
+                             bool(meta.get("failed", False)), len(meta.get("lost_attempts") or ()))
         self._check_saved_learner()
         if self.summary.n:
             self.store.write_summary(self.summary.to_dict())
@@ -247,7 +255,8 @@ class EpisodeManager:
                 "wall_time_s": round(wall, 4), "sample_info": sample.info, **episode.info}
         self.store.write_rollout(index, arrays, meta)
         self.learner.tell(sample, learner_rewards)
-        self.summary.add(episode.ret, episode.success, episode.failed)
+        self.summary.add(episode.ret, episode.success, episode.failed,
+                         len(episode.info.get("lost_attempts") or ()))
         self.store.write_summary(self.summary.to_dict())
         self.store.write_learner({"mean": np.asarray(self.learner.mean, dtype=float)},
                                  {"n_told": self.learner.n_told, "learner": self.learner.name})

@@ -54,6 +54,14 @@ OVERRUN = "overrun"
 
 UNITS = {POSITION: "rad", VELOCITY: "rad/s", TORQUE: "N m", TORQUE_RATE: "N m/s"}
 
+#: Faults that say nothing about the commanded motion: the host ran late
+#: (``overrun``), replies went missing or came late (``puck_silent``,
+#: ``late_reply``), a corrupted frame (``error_frame``), or the pendant's
+#: Shift-idle. A learner may run the same parameters again after one (the arm
+#: was stopped safely and the operator re-activated it); limit violations,
+#: an unstable simulation, an E-stop or a dead bus are never retried.
+TRANSIENT_FAULTS = frozenset({OVERRUN, "puck_silent", "late_reply", "error_frame", "idle"})
+
 #: Sensor-noise allowance for a joint that started beyond its soft limit [rad].
 POSITION_RATCHET_TOLERANCE = 0.01
 #: Ticks kept in the fault record (libfranka keeps the last 50 states too).

@@ -5,8 +5,13 @@ Per rollout (:meth:`BallCupEpisode.run_episode`):
 1. **Start pose, ball at rest.** On a simulator (a backend with ``reset``):
    reset the whole simulation to the DMP's start ``y0`` (the string hangs
    straight and still). Otherwise (the real arm): a jerk-limited
-   Ruckig move to ``y0``, then hold there until the ball has been still for
-   :attr:`EpisodeSettings.ball_still_time` (or :attr:`EpisodeSettings.settle_timeout`).
+   Ruckig move to ``y0``, then :class:`~wamctl.controllers.PoseHold` (PD with
+   integral action, so the unmodelled cup, string and ball do not leave the
+   arm a few mrad below ``y0``) until every joint is within
+   :attr:`EpisodeSettings.start_tolerance` of ``y0`` and the ball has been
+   still for :attr:`EpisodeSettings.ball_still_time` (or
+   :attr:`EpisodeSettings.settle_timeout`). The movement starts from there
+   with the integral dropped: the arm's state is then the simulator's reset.
 2. **The movement.** The DMP stepper is the reference of
    :class:`~wamctl.controllers.JointTracking` (SL gains, inverse-dynamics
    feed-forward from the *arm-only* Pinocchio model: the controller knows the
@@ -18,11 +23,16 @@ Per rollout (:meth:`BallCupEpisode.run_episode`):
    the real arm works the same), the cup from forward kinematics of the
    logged joint angles (:class:`~tasks.ballcup.kinematics.CupKinematics`).
 
-A rollout that stops early (a safety fault, an unstable simulation, a lost
-backend) is **failed**: all its rewards are zero, it is never a success, and its
-fault is in the result's ``info``; it is never used as data. A rollout the
-operator stops (Ctrl-C: the loop brings the arm to rest) raises
-``KeyboardInterrupt`` instead: it says nothing about θ and is not stored.
+A rollout that stops early on a limit (a safety fault, an unstable
+simulation) is **failed**: all its rewards are zero, it is never a success,
+and its fault is in the result's ``info``. A rollout stopped by a fault that
+says nothing about θ (:data:`~wamctl.safety.TRANSIENT_FAULTS`: the host ran
+late, replies went missing, the pendant's Shift-idle) is **run again** with
+the same θ and exploration, up to :attr:`EpisodeSettings.attempts` times in
+all; the lost attempts are listed in ``info["lost_attempts"]``. On the WAM the
+fault demoted the safety puck, so each new attempt waits for the operator's
+Shift+Activate. A rollout the operator stops (Ctrl-C: the loop brings the
+arm to rest) raises ``KeyboardInterrupt`` instead: it is not stored.
 
 Reward for the learner
 ----------------------
@@ -46,9 +56,9 @@ from wamctl.controllers import JointTracking
 from wamctl.dmp import DMP
 from wamctl.dynamics import ArmDynamics
 from wamctl.episodes import EpisodeResult
-from wamctl.errors import BackendError
-from wamctl.loop import ControlLoop, EpisodeLog
-from wamctl.safety import INTERRUPTED, SafetyLimits
+from wamctl.errors import BackendError, SafetyFault
+from wamctl.loop import ControlLoop, EpisodeLog, LoopResult
+from wamctl.safety import INTERRUPTED, TRANSIENT_FAULTS, SafetyLimits
 
 from .kinematics import CupKinematics
 from .reward import ALPHA, ball_in_cup, rewards, rim_crossing
@@ -56,6 +66,12 @@ from .scene import BallCupConfig
 
 #: Logged trajectories are stored in single precision (µrad resolution is plenty).
 LOG_DTYPE = np.float32
+
+
+def _stderr(message: str) -> None:
+    import sys
+
+    print(f"wamctl: {message}", file=sys.stderr, flush=True)
 
 
 @dataclass(frozen=True)
@@ -74,6 +90,10 @@ class EpisodeSettings:
         Hardware start: ... for this long [s].
     settle_timeout : float
         Hardware start: give up waiting for a still ball after this long [s].
+    start_tolerance : float
+        Hardware start: every joint within this of ``y0`` before the movement [rad].
+    attempts : int
+        Tries per rollout when transient faults stop it (1: never retry).
     alpha : float
         Reward scaling α [1/m²] (Kober & Peters: 100).
     """
@@ -84,11 +104,17 @@ class EpisodeSettings:
     ball_still_speed: float = 0.02
     ball_still_time: float = 0.5
     settle_timeout: float = 15.0
+    start_tolerance: float = 1e-3
+    attempts: int = 3
     alpha: float = ALPHA
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.hold) and self.hold >= 0):
             raise ValueError(f"EpisodeSettings.hold must be >= 0 s, got {self.hold!r}")
+        if not (isinstance(self.attempts, int) and self.attempts >= 1):
+            raise ValueError(f"EpisodeSettings.attempts must be an integer >= 1, got {self.attempts!r}")
+        if not (math.isfinite(self.start_tolerance) and self.start_tolerance > 0):
+            raise ValueError(f"EpisodeSettings.start_tolerance must be > 0 rad, got {self.start_tolerance!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -111,11 +137,14 @@ class BallCupEpisode:
         Arm-only model for the feed-forward and the cup kinematics.
     limits : SafetyLimits, optional
         The loop's safety limits (default from :mod:`wamctl.robot`).
+    notify : callable, optional
+        Receives a sentence for the operator when an attempt is lost (default: stderr).
     """
 
     def __init__(self, backend: Backend, dmp: DMP, config: BallCupConfig | None = None,
                  settings: EpisodeSettings | None = None, dynamics: ArmDynamics | None = None,
-                 limits: SafetyLimits | None = None) -> None:
+                 limits: SafetyLimits | None = None,
+                 notify: Callable[[str], None] | None = None) -> None:
         if dmp.n_dims != robot.N_JOINTS:
             raise ValueError(f"the Ball-in-a-Cup DMP needs {robot.N_JOINTS} dimensions, got {dmp.n_dims}")
         if not math.isclose(dmp.dt, backend.period, rel_tol=1e-9):
@@ -133,6 +162,7 @@ class BallCupEpisode:
         self._gains = {k: np.asarray(v, dtype=float) for k, v in
                        (("kp", self.settings.kp), ("kd", self.settings.kd)) if v is not None}
         self._ball = np.full((self.n_ticks + 1, 3), np.nan)
+        self.notify = notify or _stderr
 
     # -- start ------------------------------------------------------------------------------
     def go_to_start(self) -> dict[str, Any]:
@@ -156,11 +186,12 @@ class BallCupEpisode:
         return {"start": "move", "move_s": round(moved.move.duration, 3), "settle_s": round(waited, 3)}
 
     def _wait_for_still_ball(self) -> float:
-        """Hold y0 until the ball is still; returns the time waited [s]."""
-        from wamctl.controllers import TrajectoryReference
+        """Hold y0 (with integral action) until the arm is there and the ball is
+        still; returns the time waited [s]."""
+        from wamctl.controllers import PoseHold
 
         period, s = self.backend.period, self.settings
-        hold = JointTracking(self.dynamics, TrajectoryReference(self.dmp.y0[None, :]), **self._gains)
+        hold = PoseHold(self.dynamics, self.dmp.y0, **self._gains)
         needed = max(1, int(round(s.ball_still_time / period)))
         limit = int(math.ceil(s.settle_timeout / period))
         state: dict[str, Any] = {"last": None, "still": 0}   # last position, still ticks in a row
@@ -174,17 +205,23 @@ class BallCupEpisode:
                 state["still"] = state["still"] + 1 if speed < s.ball_still_speed else 0
             state["last"] = None if position is None else np.array(position, dtype=float)
 
-        # run in chunks so the wait can end as soon as the ball is still
+        # run in chunks so the wait can end as soon as the ball is still; the
+        # integral carries over the chunks (one controller, reset only once)
         chunk = needed
         waited = 0
         while waited < limit:
             self.loop.run(hold, chunk, on_tick=watch).raise_for_fault()
+            hold.keep_integral = True
             waited += chunk
-            if state["still"] >= needed:
+            if state["still"] >= needed and float(np.max(np.abs(hold.error))) <= s.start_tolerance:
                 return waited * period
-        raise BackendError(f"the ball did not come to rest within {s.settle_timeout} s at the start "
-                           f"pose (still below {s.ball_still_speed} m/s for {s.ball_still_time} s); "
-                           f"steady it by hand or check the ball tracker")
+        worst = int(np.argmax(np.abs(hold.error)))
+        raise BackendError(f"the arm did not settle at the start pose within {s.settle_timeout} s: "
+                           f"J{worst + 1} is {1e3 * hold.error[worst]:+.2f} mrad from y0 (tolerance "
+                           f"{1e3 * s.start_tolerance:.2f} mrad), the ball "
+                           f"{'still' if state['still'] >= needed else 'moving'} (still below "
+                           f"{s.ball_still_speed} m/s for {s.ball_still_time} s needed); steady the "
+                           f"ball by hand, check the ball tracker or raise start_tolerance")
 
     # -- one rollout -------------------------------------------------------------------------
     def run_episode(self, params: np.ndarray, *, noise: np.ndarray | None = None,
@@ -194,38 +231,49 @@ class BallCupEpisode:
 
         ``noise`` (T, 7) and ``eps_t`` (T, n_params) are per-step exploration of
         learners that use it (see :meth:`wamctl.dmp.DMP.rollout`). ``observer`` is
-        called after every tick of the movement and the hold (e.g. to render frames).
+        called after every tick of the movement and the hold (e.g. to render frames;
+        a lost attempt's ticks included).
+
+        Raises
+        ------
+        SafetyFault
+            The start (move, hold) failed on a limit, or on transient faults in
+            every attempt.
+        BackendError
+            Transient faults stopped the movement in every attempt; the
+            operator did not re-activate; no ball position.
+        KeyboardInterrupt
+            The operator stopped the rollout (Ctrl-C).
         """
-        backend = self.backend
-        start_info = self.go_to_start()
-        if backend.ball_position() is None:
-            raise BackendError(f"backend {backend.name!r} reports no ball position; Ball-in-a-Cup "
-                               f"needs one (sim: a scene with a body 'ball'; can: --ball-udp)")
-        reference = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
-        controller = JointTracking(self.dynamics, reference, **self._gains)
-        log = EpisodeLog.allocate(self.n_ticks)
-        ball = self._ball
-        ball[:] = np.nan
-        lockstep = backend.lockstep
-        # A lockstep write() advances the state to tick k+1 before on_tick(k) runs,
-        # so the ball read there belongs to row k+1; on a free-running backend it is
-        # the latest tracker sample, i.e. row k.
-        ball[0] = backend.ball_position()
-
-        def record_ball(tick: int, state: JointState) -> None:
-            ball[tick + 1 if lockstep else tick] = backend.ball_position()
-            if observer is not None:
-                observer(tick, state)
-
-        result = self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log)
+        settings = self.settings
+        lost: list[dict[str, Any]] = []
+        for attempt in range(1, settings.attempts + 1):
+            try:
+                start_info = self.go_to_start()
+            except SafetyFault as err:
+                if err.fault.quantity not in TRANSIENT_FAULTS or attempt == settings.attempts:
+                    raise
+                self._lose(lost, "start", err.fault, attempt)
+                continue
+            result, log = self._movement(params, noise, eps_t, observer)
+            fault = result.fault
+            if fault is None or fault.quantity not in TRANSIENT_FAULTS:
+                break
+            self._lose(lost, "movement", fault, attempt)
+            if attempt == settings.attempts:
+                raise BackendError(f"the rollout was stopped {settings.attempts} times in a row by "
+                                   f"faults that are not the motion's (last: {fault.message}); "
+                                   f"check the host's real-time setup and the bus, then resume")
         if result.fault is not None and result.fault.quantity == INTERRUPTED:
             # the operator stopped the arm (Ctrl-C): not an outcome of θ, never data
             raise KeyboardInterrupt(result.fault.message)
         n = log.n
         q = log.q[:n]
-        ball_path = ball[:n].copy()
+        ball_path = self._ball[:n].copy()
         cup = self.cup.path(q)
         info: dict[str, Any] = {"ticks": n, "stats": result.stats.as_dict(), **start_info}
+        if lost:
+            info["lost_attempts"] = lost
         failed = result.fault is not None
         if failed:
             info["fault"] = result.fault.as_dict()
@@ -250,6 +298,37 @@ class BallCupEpisode:
                   "rim": cup.rim.astype(LOG_DTYPE)}
         return EpisodeResult(rewards=rewards_full, learner_rewards=learner, success=bool(success),
                              arrays=arrays, info=info, failed=failed)
+
+    def _movement(self, params: np.ndarray, noise: np.ndarray | None, eps_t: np.ndarray | None,
+                  observer: Callable[[int, JointState], None] | None) -> tuple[LoopResult, EpisodeLog]:
+        """The DMP through the loop, then the goal held; the ball logged every tick."""
+        backend = self.backend
+        if backend.ball_position() is None:
+            raise BackendError(f"backend {backend.name!r} reports no ball position; Ball-in-a-Cup "
+                               f"needs one (sim: a scene with a body 'ball'; can: --ball-udp)")
+        reference = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
+        controller = JointTracking(self.dynamics, reference, **self._gains)
+        log = EpisodeLog.allocate(self.n_ticks)
+        ball = self._ball
+        ball[:] = np.nan
+        lockstep = backend.lockstep
+        # A lockstep write() advances the state to tick k+1 before on_tick(k) runs,
+        # so the ball read there belongs to row k+1; on a free-running backend it is
+        # the latest tracker sample, i.e. row k.
+        ball[0] = backend.ball_position()
+
+        def record_ball(tick: int, state: JointState) -> None:
+            ball[tick + 1 if lockstep else tick] = backend.ball_position()
+            if observer is not None:
+                observer(tick, state)
+
+        return self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log), log
+
+    def _lose(self, lost: list[dict[str, Any]], phase: str, fault: Any, attempt: int) -> None:
+        """Note an attempt lost to a transient fault and tell the operator."""
+        lost.append({"attempt": attempt, "phase": phase, **fault.as_dict()})
+        self.notify(f"attempt {attempt}/{self.settings.attempts} of this rollout lost in the {phase} "
+                    f"({fault.message}); running the same parameters again")
 
     def learner_rewards(self, per_tick: np.ndarray) -> np.ndarray:
         """(K,) episode rewards → (T,) policy-step rewards, the hold booked on step T − 1."""

@@ -186,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
         done = manager.resume() if args.resume is not None else 0
         progress = RichProgress(total, done, description=f"ballcup seed {config.get('seed')}")
         manager.on_rollout = progress.update
+        runner.notify = lambda message: progress.console.print(f"wamctl: {message}", markup=False,
+                                                               style="yellow")
         try:
             with progress:
                 summary = manager.run(total)
@@ -199,5 +201,6 @@ def run(args: argparse.Namespace) -> int:
                       "successes": int(sum(summary.success)),
                       "success_rate_last_10": summary.recent_success_rate(),
                       "best_return": max(summary.returns) if summary.returns else None,
+                      "failed": len(summary.failed), "lost_attempts": summary.lost_attempts,
                       "plot": str(plot)}))
     return 0
