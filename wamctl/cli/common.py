@@ -47,6 +47,8 @@ def number_in(kind: type[int] | type[float], low: float | None = None, high: flo
 
 #: ``> 0``, finite.
 positive_float = number_in(float, 0.0, low_open=True)
+#: ``>= 0``, finite.
+non_negative_float = number_in(float, 0.0)
 #: ``>= 1``.
 positive_int = number_in(int, 1)
 #: A control period in seconds, 0.0005 .. 0.02 (2 kHz .. 50 Hz).
@@ -70,7 +72,8 @@ def add_backend_arguments(parser: argparse.ArgumentParser, *, realtime_default: 
     add_can_arguments(parser)
 
 
-def add_can_arguments(parser: argparse.ArgumentParser) -> None:
+def add_can_arguments(parser: argparse.ArgumentParser, *, host: bool = True) -> None:
+    """python-can's bus options; ``host`` adds the CAN backend's own (not the emulator's)."""
     group = parser.add_argument_group("CAN bus (python-can names; --backend can)")
     group.add_argument("-i", "--interface", default=argparse.SUPPRESS,
                        help="python-can interface, e.g. socketcan, pcan, virtual (env CAN_INTERFACE)")
@@ -81,11 +84,25 @@ def add_can_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--ball-udp", default=argparse.SUPPRESS, metavar="HOST:PORT",
                        help="where ball positions arrive over UDP for ball-in-a-cup on CAN "
                             "(default 127.0.0.1:50555)")
+    if host:
+        group.add_argument("--max-missed", type=positive_int, default=argparse.SUPPRESS, metavar="N",
+                           help="consecutive missed position replies of a puck that make a fault "
+                                "(default 2, or env WAMCTL_CAN_MAX_MISSED). Raise it only for an "
+                                "emulator on a host with scheduling stalls: on the arm, N missed "
+                                "ticks are N periods without control")
+        group.add_argument("--reply-timeout", type=number_in(float, 0.0, low_open=True, unit="s"),
+                           default=argparse.SUPPRESS, metavar="SECONDS",
+                           help="deadline for the position replies after each request (default half "
+                                "the period: 1 ms at 500 Hz; a real bus answers in ~0.9 ms). A "
+                                "software bus between processes may need more; it must stay below "
+                                "the period")
 
 
 def can_options(args: argparse.Namespace) -> dict[str, Any]:
     """The CAN options the user gave explicitly (python-can fills in the rest)."""
-    return {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "ball_udp") if hasattr(args, k)}
+    return {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "ball_udp", "max_missed",
+                                         "reply_timeout")
+            if hasattr(args, k)}
 
 
 def backend_options(args: argparse.Namespace) -> dict[str, Any]:
@@ -98,6 +115,11 @@ def backend_options(args: argparse.Namespace) -> dict[str, Any]:
             options["scene"] = scene
     elif args.backend == "can":
         options.update(can_options(args))
+        timeout = options.get("reply_timeout")
+        if timeout is not None and timeout >= args.period:
+            raise ConfigError(f"the reply deadline must be shorter than the control period "
+                              f"({args.period} s): the replies, the controller and the torques "
+                              f"all fit in one tick", field="--reply-timeout", value=timeout)
     else:  # pragma: no cover - argparse choices guard this
         raise ConfigError("unknown backend", field="--backend", value=args.backend)
     return options
