@@ -103,6 +103,85 @@ def test_idle_pucks_brake_the_arm():
     braked.close()
 
 
+def timed_frames(t0: float, ticks: int, seed: int, units: int = 200) -> list[can.Message]:
+    """A host's cycle as it is on the bus: GET P, then 0.7 ms later the two packed
+    torque frames, every 2 ms from wall time ``t0``, with random torques (up to
+    ``units`` puck units: 0.07 N m on J1, 0.04 N m on J7, a new one every tick)."""
+    rng = np.random.default_rng(seed)
+    get_p = p.encode_get(p.motor_properties(200)["P"])
+    t_prop = p.motor_properties(200)["T"]
+    frames = []
+    for k in range(ticks):
+        t = t0 + 0.002 * k
+        frames.append(can.Message(arbitration_id=p.encode_id(p.HOST_ID, p.Group.WAM, to_group=True),
+                                  data=get_p, is_extended_id=False, timestamp=t))
+        values = rng.integers(-units, units, size=8)
+        for i, group in enumerate((p.Group.LOWER_TORQUE, p.Group.UPPER_TORQUE)):
+            frames.append(can.Message(arbitration_id=p.encode_id(p.HOST_ID, group, to_group=True),
+                                      data=p.pack_torques(values[4 * i:4 * i + 4], t_prop),
+                                      is_extended_id=False, timestamp=t + 0.0007))
+    return frames
+
+
+def test_clock_pacing_simulates_each_frame_at_its_bus_timestamp():
+    """However late the emulator gets to a frame, the arm is simulated to the
+    frame's timestamp first: handled promptly or in bursts after stalls, the same
+    frames give the same position replies, bit for bit."""
+    t0 = time.time() - 0.5
+    frames = timed_frames(t0, 60, seed=3)
+    replies = []
+    for stalls in (False, True):
+        got: list[int] = []
+        wam_bus, host_bus = virtual_pair()
+        wam = VirtualWam(wam_bus, MujocoArm(q0=START), pacing="clock", zeroed=True, awake=True)
+        wam._t_sim = t0 - 0.001          # as start() would have set it, without the thread
+        wam.press("activate")
+        rng = np.random.default_rng(8)
+        worst = 0.0
+        for msg in frames:
+            if stalls and rng.random() < 0.1:
+                time.sleep(0.004)         # the emulator is late: a burst of frames follows
+            wam.receive(msg)
+            if msg.arbitration_id == p.encode_id(p.HOST_ID, p.Group.WAM, to_group=True):
+                # answered from the state extrapolated to the request (second order),
+                # simulated to it after: within a few counts of the simulated pose
+                # (J7, spun at ~5 rad/s by a new random torque every tick, is the worst)
+                counts = [p.decode_position(host_bus.recv(timeout=0.05).data) for _ in range(N_JOINTS)]
+                theta = np.array(counts) * 2 * np.pi / 4096
+                q_reply = p.WAM7_TRANSMISSION.m2jp @ theta
+                worst = max(worst, float(np.max(np.abs(q_reply - np.array(wam.snapshot()["q"])))))
+                got.extend(counts)
+        assert worst < 1e-3, worst
+        replies.append(got)
+        assert wam.stats.late_events == 0 and wam.stats.unstamped == 0
+        wam.physics.close()
+        wam_bus.shutdown()
+        host_bus.shutdown()
+    assert len(replies[0]) == 7 * 60
+    assert replies[0] == replies[1]
+    # and the arm did move under the torques (the replies are not all the same)
+    assert len(set(replies[0])) > 7 * 10
+
+
+def test_sim_advance_splits_any_duration_into_stable_steps():
+    with MujocoBackend(scene=None) as whole, MujocoBackend(scene=None) as pieces:
+        for backend in (whole, pieces):
+            backend.reset(START)
+            backend.activate()
+        tau = np.full(N_JOINTS, 0.5)
+        for _ in range(10):
+            whole.advance(0.002, tau)            # one physics step each
+            pieces.advance(0.0013, tau)          # two steps of another length
+            pieces.advance(0.0007, tau)
+        assert whole.read().t == pytest.approx(0.02) and pieces.read().t == pytest.approx(0.02)
+        # the same motion to the integrator's step-size error (first order: ~1 %)
+        moved = np.abs(whole.read().q - START)
+        assert moved.max() > 1e-2
+        assert np.all(np.abs(pieces.read().q - whole.read().q) <= 0.02 * moved + 1e-6)
+        long = whole.advance(0.011, tau)         # 6 steps of 1.83 ms, none above physics_dt
+        assert long is Status.OK and whole.read().t == pytest.approx(0.031)
+
+
 def test_clock_pacing_follows_the_wall_clock_and_drops_stale_torques():
     wam_bus, host_bus = virtual_pair()
     arm = HeldArm()
@@ -112,7 +191,7 @@ def test_clock_pacing_follows_the_wall_clock_and_drops_stale_torques():
         backend.open()
         wam.press("activate")
         backend.activate()
-        start_steps, start = arm.steps, time.monotonic()
+        start_sim, start = arm.simulated, time.monotonic()
         for _ in range(20):                 # torques keep coming for 20 ticks ...
             backend.read()
             backend.write(np.full(N_JOINTS, 0.3))
@@ -120,8 +199,8 @@ def test_clock_pacing_follows_the_wall_clock_and_drops_stale_torques():
         assert np.any(arm.last_tau != 0.0)
         time.sleep(0.2)                     # ... then stop: the emulator keeps time
         elapsed = time.monotonic() - start
-        steps = arm.steps - start_steps
-        assert 0.5 * elapsed / arm.period < steps <= elapsed / arm.period + 2
+        simulated = arm.simulated - start_sim
+        assert 0.5 * elapsed < simulated <= elapsed + 0.002
         assert np.all(arm.last_tau == 0.0), "a torque older than HOLD_TIMEOUT must not be held"
     finally:
         backend.close()
@@ -384,7 +463,7 @@ def test_status_and_move_drive_the_emulator_with_backend_can(capsys, monkeypatch
     channel = f"cli-{uuid.uuid4().hex}"
     emulator = threading.Thread(target=main, daemon=True, args=(
         ["emulate", "-i", "virtual", "-c", channel, "--activate", "--zeroed", "--seconds", "15",
-         "--period", "0.01"],))
+         "--period", "0.01", "--pacing", "torque"],))   # time stands still once move idles the arm
     emulator.start()
     can_options = ["--backend", "can", "-i", "virtual", "-c", channel, "--period", "0.01"]
     try:

@@ -37,15 +37,29 @@ is put, at rest or at a constant velocity; protocol tests). Received torques dri
 mode applies none and brakes resistively (extra joint damping
 ``k diag(J2MP^T J2MP)``, implicit in MuJoCo's Euler integrator). Two pacings:
 
-``"torque"`` (default)
+``"torque"``
     One control period is simulated per received *pair* of packed-torque
     frames, so the emulated arm runs in lockstep with the host's loop: the
     same dynamics as ``--backend sim`` whatever the host's jitter. While no
     torques arrive, time stands still.
-``"clock"``
-    Periods are simulated as the wall clock passes, holding the last torques
-    (zero after :data:`HOLD_TIMEOUT` without a frame, as a watchdog would),
-    like a real arm that never stops.
+``"clock"`` (``wamctl emulate``'s default)
+    The arm moves on the wall clock, like a real arm that never stops, and
+    every frame is simulated *at its bus timestamp*: before a frame is handled
+    the physics is advanced (any duration, in steps no longer than the
+    scene's ``physics_dt``) from the previous event to the frame's
+    ``msg.timestamp``, under the torques held until then (zero after
+    :data:`HOLD_TIMEOUT` without a torque frame, as a watchdog would). So a
+    GET P is answered with the positions at the instant it was on the bus
+    and torques act from the instant they were, however late this process
+    gets to them: the emulator's own scheduling delays do not show in what
+    the host measures (a real puck samples within microseconds). A GET P is
+    answered *before* the simulation is advanced to it (the host is waiting),
+    from the state extrapolated to the request, ``q + h dq + h^2/2 ddq`` with
+    the acceleration under the torques held (``h`` < a period; within a few
+    encoder counts, see the tests); the simulation then advances exactly.
+    Between frames the physics follows the wall clock :data:`CLOCK_LAG`
+    behind, so a frame handled up to that late is still on time; later ones
+    are counted (``late_events``) and applied at the simulated time reached.
 
 Reported positions are ``floor(J2MP q CTS / 2 pi) + offset`` counts, where
 ``offset`` is set by the host's P writes; at power-up (``zeroed=False``) the
@@ -99,8 +113,18 @@ LONG_PROPERTIES = frozenset({"P", "CTS", "MECH", "DP", "E", "OT", "CT", "M", "JP
                              "SN"})
 #: In "clock" pacing, torques older than this are dropped [s].
 HOLD_TIMEOUT = 0.05
-#: Simulated time the "clock" pacing catches up at most per loop turn [s].
+#: Simulated time the "clock" pacing catches up at most at once [s] (the
+#: rest of a longer gap is dropped and counted: the emulator was stopped).
 MAX_CATCH_UP = 0.1
+#: "clock" pacing: between frames the physics trails the wall clock by this [s].
+CLOCK_LAG = 0.004
+#: "clock" pacing: a frame this soon after the last simulated instant is handled
+#: there [s] (the second torque frame, the safety poll right after a GET P): it
+#: saves a physics step per frame and moves an event by at most this much.
+MIN_ADVANCE = 1e-4
+#: "clock" pacing: a frame timestamp further than this from the wall clock is
+#: not trusted (the interface gives none, or another clock); "now" is used [s].
+TIMESTAMP_TRUST = 1.0
 
 
 # ----------------------------------------------------------------------------- physics
@@ -115,6 +139,17 @@ class ArmPhysics(Protocol):
     def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
         """Simulate one period under joint torques ``tau`` [N m]; joints with
         ``braked`` True get the idle brake instead."""
+
+    def advance(self, tau: np.ndarray, braked: np.ndarray, seconds: float) -> None:
+        """As :meth:`step`, for any duration ``seconds`` >= 0 (event-timed pacing)."""
+
+    def positions_ahead(self, seconds: float) -> np.ndarray:
+        """q [rad], shape (7,), ``seconds`` (< a period) from now under the present
+        acceleration: ``q + h dq + h^2/2 ddq`` (event-timed pacing answers a GET P
+        with it before simulating; the error, O(h^3), is far below a count)."""
+
+    def torques_changed(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        """The pucks' torques changed now (the acceleration ahead changes with them)."""
 
     def ball_position(self) -> np.ndarray | None:
         """World position of the ball [m], if the scene has one."""
@@ -204,7 +239,8 @@ class MujocoArm:
         self._data = self._sim.data   # the one MjData; read as the last step left it
         self.assistant = assistant if self._other_dof.size else None
         self.assisting = False
-        self._still_steps = 0
+        self._still_time = 0.0
+        self._ddq = np.zeros(N_JOINTS)   # joint accelerations under the torques held now
         self._grip = 0.0
         self._anchor: np.ndarray | None = None
 
@@ -212,28 +248,54 @@ class MujocoArm:
         return self._sim.read().q
 
     def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        self._prepare(braked, self.period)
+        self._sim.write(np.where(braked, 0.0, tau))
+        self._check()
+
+    def positions_ahead(self, seconds: float) -> np.ndarray:
+        h = float(seconds)
+        state = self._sim.read()
+        return state.q + h * state.dq + (0.5 * h * h) * self._ddq
+
+    def torques_changed(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        """New torques from now: the acceleration :meth:`positions_ahead` uses."""
+        if not np.array_equal(braked, self._braked):
+            self._braked = braked.copy()
+            self._sim.model.dof_damping[self._dof] = self._damping + np.where(braked, self._brake, 0.0)
+        self._ddq = self._sim.forward(np.where(braked, 0.0, tau))
+
+    def advance(self, tau: np.ndarray, braked: np.ndarray, seconds: float) -> None:
+        if not seconds > 0.0:
+            return
+        self._prepare(braked, seconds)
+        self._sim.advance(seconds, np.where(braked, 0.0, tau))
+        self._check()
+        self._ddq = self._sim.data.qacc[self._dof].copy()
+
+    def _prepare(self, braked: np.ndarray, seconds: float) -> None:
         if not np.array_equal(braked, self._braked):
             self._braked = braked.copy()
             self._sim.model.dof_damping[self._dof] = self._damping + np.where(braked, self._brake, 0.0)
         if self.assistant is not None:
-            self._assist()
-        self._sim.write(np.where(braked, 0.0, tau))
+            self._assist(seconds)
+
+    def _check(self) -> None:
         fault = self._sim.fault
         if fault is not None:   # unstable: restart at rest at the last good pose, and say so
             self._sim.reset(self._sim.read().q.copy())
             raise RuntimeError(fault.message)
 
-    def _assist(self) -> None:
-        """The assistant's extra string damping for the next period (see :class:`BallAssistant`)."""
+    def _assist(self, seconds: float) -> None:
+        """The assistant's extra string damping for the next ``seconds`` (see :class:`BallAssistant`)."""
         helper = self.assistant
         state = self._sim.read()
         if self._anchor is None or np.max(np.abs(state.dq)) > helper.arm_moving_speed \
                 or np.max(np.abs(state.q - self._anchor)) > helper.arm_still_angle:
             self._anchor = state.q.copy()     # moved: stillness is timed from here
-            self._still_steps = 0
+            self._still_time = 0.0
         else:
-            self._still_steps += 1
-        gripping = self._still_steps * self.period - helper.arm_still_time
+            self._still_time += seconds
+        gripping = self._still_time - helper.arm_still_time
         self.assisting = gripping >= 0.0
         grip = min(1.0, gripping / helper.grip_time) if self.assisting and helper.grip_time > 0 else \
             float(self.assisting)
@@ -286,6 +348,8 @@ class HeldArm:
         self.last_tau = np.zeros(N_JOINTS)
         self.last_braked = np.ones(N_JOINTS, dtype=bool)
         self.steps = 0
+        #: time simulated by step()/advance() [s]
+        self.simulated = 0.0
         self.place(q0)
 
     def place(self, q: np.ndarray, velocity: np.ndarray | None = None) -> None:
@@ -298,16 +362,26 @@ class HeldArm:
     def joint_positions(self) -> np.ndarray:
         return self._q0 + self._velocity * (time.monotonic() - self._t0)
 
+    def positions_ahead(self, seconds: float) -> np.ndarray:
+        return self.joint_positions()    # already the wall clock's
+
+    def torques_changed(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        pass
+
     def step(self, tau: np.ndarray, braked: np.ndarray) -> None:
+        self.advance(tau, braked, self.period)
+
+    def advance(self, tau: np.ndarray, braked: np.ndarray, seconds: float) -> None:
         self.last_tau = np.where(braked, 0.0, tau)
         self.last_braked = braked.copy()
         self.steps += 1
+        self.simulated += seconds
 
     def ball_position(self) -> np.ndarray | None:
         return None
 
     def sim_time(self) -> float:
-        return self.steps * self.period
+        return self.simulated
 
     def close(self) -> None:
         pass
@@ -434,6 +508,12 @@ class EmulatorStatistics:
     garbage_sent: int = 0
     steps: int = 0
     auto_activations: int = 0
+    #: "clock" pacing: frames handled after the simulation had passed their timestamp
+    late_events: int = 0
+    #: "clock" pacing: frames without a usable timestamp (simulated at arrival)
+    unstamped: int = 0
+    #: "clock" pacing: simulated time dropped after the emulator stalled [s]
+    dropped_s: float = 0.0
     physics_error: str | None = None
 
 
@@ -486,6 +566,8 @@ class VirtualWam:
         self.auto_activate = auto_activate
         #: monotonic time the WAM fell from Shift-activate to Shift-idle (operator's cue)
         self._fell_idle_at: float | None = None
+        #: while a GET P is answered before the simulation reached it: how far ahead [s]
+        self._ahead = 0.0
         self.bus = bus
         self.physics = physics
         self.pacing = pacing
@@ -521,7 +603,8 @@ class VirtualWam:
         self._sequence = itertools.count()
         self._torque_groups_seen: set[int] = set()
         self._last_torque_time = -math.inf
-        self._next_step = 0.0
+        #: "clock" pacing: wall time (time.time(), the bus timestamps' clock) simulated up to
+        self._t_sim = 0.0
         self._ball = BallPositionSender(ball_udp) if physics.ball_position() is not None else None
         self._garbage_rng = np.random.default_rng(0)
         self.error: BaseException | None = None
@@ -531,7 +614,7 @@ class VirtualWam:
         """Answer on the bus from a background thread."""
         if self._thread is None:
             self._stop.clear()
-            self._next_step = time.monotonic() + self.physics.period
+            self._t_sim = time.time()
             self._thread = threading.Thread(target=self._run, name="virtual-wam", daemon=True)
             self._thread.start()
         return self
@@ -558,10 +641,11 @@ class VirtualWam:
                 msg = self.bus.recv(timeout=timeout)
                 with self._lock:
                     if msg is not None:
-                        self.handle(msg)
+                        self.receive(msg)
                     self._send_due()
-                    if self.pacing == "clock":
-                        self._step_on_clock()
+                    if self.pacing == "clock" and time.time() - CLOCK_LAG - self._t_sim >= self.physics.period \
+                            and self._advance_to(time.time() - CLOCK_LAG):
+                        self._publish_ball()
                     self._operator()
         except Exception as err:   # noqa: BLE001 - reported through .error, the thread ends
             self.error = err
@@ -572,7 +656,7 @@ class VirtualWam:
         if self._scheduled:
             due.append(self._scheduled[0][0])
         if self.pacing == "clock":
-            due.append(self._next_step)
+            due.append(now + (self._t_sim + self.physics.period + CLOCK_LAG - time.time()))
         if self._fell_idle_at is not None and self.auto_activate is not None:
             due.append(self._fell_idle_at + self.auto_activate)
         return max(0.0, min(due) - now)
@@ -617,6 +701,8 @@ class VirtualWam:
                 for puck in self.pucks.values():
                     if puck.status is p.PuckStatus.READY:
                         puck.mode = p.MotorMode.TORQUE
+            if self.pacing == "clock":
+                self.physics.torques_changed(*self.joint_torques())
             return safety.mode
 
     def silence(self, node: int, silent: bool = True) -> None:
@@ -690,6 +776,39 @@ class VirtualWam:
                 return can.Message(arbitration_id=can_id, data=data, is_extended_id=False)
 
     # -- frame handling ------------------------------------------------------------------
+    def receive(self, msg: can.Message) -> None:
+        """One frame off the bus: in clock pacing the arm is first simulated up
+        to the frame's timestamp, then the frame is handled (:meth:`handle`)."""
+        with self._lock:
+            if self.pacing != "clock":
+                self.handle(msg)
+                return
+            t = self._event_time(msg)
+            if self._is_cyclic_request(msg) and 0.0 < t - self._t_sim < self.physics.period:
+                # the replies first, from the state extrapolated to t (the host waits
+                # for them); the simulation to t after, off the critical path
+                self._ahead = t - self._t_sim
+                try:
+                    self.handle(msg)
+                finally:
+                    self._ahead = 0.0
+                advanced = self._advance_to(t)
+            else:
+                advanced = self._advance_to(t)
+                self.handle(msg)
+                if msg.data and msg.data[0] & 0x80:   # a SET or packed torques: may change them
+                    self.physics.torques_changed(*self.joint_torques())
+            if advanced:
+                self._publish_ball()
+
+    def _is_cyclic_request(self, msg: can.Message) -> bool:
+        """A GET P to a group (the host's position request)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id \
+                or msg.arbitration_id > p.MAX_STANDARD_ID or len(msg.data) != 1:
+            return False
+        source, _, to_group = p.decode_id(msg.arbitration_id)
+        return source == p.HOST_ID and to_group and msg.data[0] == self._position_prop
+
     def handle(self, msg: can.Message) -> None:
         """React to one frame from the host (or anyone). Never raises on bad input."""
         self.stats.frames_received += 1
@@ -782,7 +901,7 @@ class VirtualWam:
         j = puck.node - 1
         counts = int(self._true_counts()[j]) + puck.offset
         if puck.role & p.ROLE_JOINT_ENCODER:
-            q = self.physics.joint_positions()[j]
+            q = self._positions()[j]
             joint_counts = int(math.floor(q * JOINT_ENCODER_COUNTS[j] / (2 * math.pi)))
             data = p.encode_combined_position(counts, joint_counts)
         else:
@@ -860,7 +979,7 @@ class VirtualWam:
         if self.safety.mode is p.SafetyMode.ACTIVE and tl2 > 0 and any(
                 abs(puck.torque) > tl2 for puck in self.pucks.values() if puck.mode is p.MotorMode.TORQUE):
             self.press(PendantButton.IDLE)      # the safety puck's torque fault
-        self._last_torque_time = time.monotonic()
+        self._last_torque_time = time.time() if self.pacing == "torque" else self._t_sim
         self._torque_groups_seen.add(group)
         if self.pacing == "torque" and len(self._torque_groups_seen) == 2:
             self._torque_groups_seen.clear()
@@ -868,10 +987,14 @@ class VirtualWam:
             self._step()
 
     # -- physics -------------------------------------------------------------------------
+    def _positions(self) -> np.ndarray:
+        """Joint angles now: at the request's instant while a GET P is answered ahead."""
+        return self.physics.positions_ahead(self._ahead) if self._ahead else self.physics.joint_positions()
+
     def _true_counts(self) -> np.ndarray:
         """Motor encoder counts of the arm's pose (before the pucks' offsets)."""
         if self._counts_now is None:
-            theta_m = self.transmission.joint_to_motor_position(self.physics.joint_positions())
+            theta_m = self.transmission.joint_to_motor_position(self._positions())
             self._counts_now = p.radians_to_counts(theta_m, [puck.cts for puck in self.pucks.values()])
         return self._counts_now
 
@@ -887,29 +1010,58 @@ class VirtualWam:
         return self.transmission.motor_to_joint_torque(tau_motor), braked
 
     def _step(self) -> None:
+        """Torque pacing: one period under the pucks' torques."""
         self._counts_now = None
         tau, braked = self.joint_torques()
-        if self.pacing == "clock" and time.monotonic() - self._last_torque_time > HOLD_TIMEOUT:
-            tau = np.zeros(N_JOINTS)
         try:
             self.physics.step(tau, braked)
         except Exception as err:   # noqa: BLE001 - an unstable sim must not kill the pucks
             self.stats.physics_error = str(err)
         self.stats.steps += 1
+        self._publish_ball()
+
+    def _event_time(self, msg: can.Message) -> float:
+        """A frame's bus time (time.time() clock), or now if its timestamp is unusable."""
+        now = time.time()
+        stamp = float(msg.timestamp or 0.0)
+        if abs(stamp - now) <= TIMESTAMP_TRUST:
+            return min(stamp, now)
+        self.stats.unstamped += 1
+        return now
+
+    def _advance_to(self, t: float) -> bool:
+        """Clock pacing: simulate from the last event to wall time ``t`` under the
+        torques held since (zero from :data:`HOLD_TIMEOUT` after the last torque
+        frame). False if there was nothing to simulate."""
+        gap = t - self._t_sim
+        if gap < MIN_ADVANCE:
+            if gap < -MIN_ADVANCE:
+                self.stats.late_events += 1
+            return False
+        if gap > MAX_CATCH_UP:          # the emulator itself was stopped: drop the excess
+            self.stats.dropped_s += gap - MAX_CATCH_UP
+            self._t_sim = t - MAX_CATCH_UP
+        self._counts_now = None
+        tau, braked = self.joint_torques()
+        expiry = self._last_torque_time + HOLD_TIMEOUT
+        try:
+            if expiry < t and np.any(tau):
+                if expiry > self._t_sim:
+                    self.physics.advance(tau, braked, expiry - self._t_sim)
+                    self._t_sim = expiry
+                tau = np.zeros(N_JOINTS)
+            self.physics.advance(tau, braked, t - self._t_sim)
+        except Exception as err:   # noqa: BLE001 - an unstable sim must not kill the pucks
+            self.stats.physics_error = str(err)
+        self._t_sim = t
+        self.stats.steps += 1
+        return True
+
+    def _publish_ball(self) -> None:
         if self._ball is not None:
             position = self.physics.ball_position()
             if position is not None:
                 self._ball.send(self.physics.sim_time(), position)
-
-    def _step_on_clock(self) -> None:
-        now = time.monotonic()
-        if now < self._next_step:
-            return
-        due = int((now - self._next_step) / self.physics.period) + 1
-        limit = max(1, int(MAX_CATCH_UP / self.physics.period))
-        for _ in range(min(due, limit)):
-            self._step()
-        self._next_step += due * self.physics.period
 
     # -- sending --------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> bool:

@@ -29,6 +29,7 @@ Simulation-only API (for tasks, rendering and tests, not part of ``Backend``):
 """
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -209,25 +210,72 @@ class MujocoBackend(Backend):
         if self._lifecycle is Lifecycle.CLOSED:
             self.fault = BackendFault("closed", "sim: write() on a closed backend; call open() first")
             return Status.ERROR
-        if self._lifecycle is Lifecycle.ACTIVE:
-            try:
-                command = np.asarray(tau, dtype=float).reshape(N_JOINTS)
-            except (TypeError, ValueError):
-                self.fault = BackendFault("bad_command", f"sim: torque command must have shape "
-                                          f"({N_JOINTS},), got {np.shape(tau)}")
-                return Status.ERROR
-            np.isfinite(command, out=self._finite)
-            if not self._finite.all():
-                joint = int(np.flatnonzero(~self._finite)[0])
-                self.fault = BackendFault("bad_command", f"sim: non-finite torque command for "
-                                          f"{JOINT_NAMES[joint]}: {command[joint]!r}", joint)
-                return Status.ERROR
-            np.clip(command, self._ctrl_low, self._ctrl_high, out=self._tau)
-        else:
-            self._tau[:] = 0.0
+        self._hold(tau)
+        if self.fault is not None:
+            return Status.ERROR
         if self.lockstep:
             self._step_periods(1)
         return self.read_status()
+
+    def _hold(self, tau: np.ndarray) -> None:
+        """Validate, clip and hold ``tau`` (zero outside ``ACTIVE``); a bad command is a fault."""
+        if self._lifecycle is not Lifecycle.ACTIVE:
+            self._tau[:] = 0.0
+            return
+        try:
+            command = np.asarray(tau, dtype=float).reshape(N_JOINTS)
+        except (TypeError, ValueError):
+            self.fault = BackendFault("bad_command", f"sim: torque command must have shape "
+                                      f"({N_JOINTS},), got {np.shape(tau)}")
+            return
+        np.isfinite(command, out=self._finite)
+        if not self._finite.all():
+            joint = int(np.flatnonzero(~self._finite)[0])
+            self.fault = BackendFault("bad_command", f"sim: non-finite torque command for "
+                                      f"{JOINT_NAMES[joint]}: {command[joint]!r}", joint)
+            return
+        np.clip(command, self._ctrl_low, self._ctrl_high, out=self._tau)
+
+    def forward(self, tau: np.ndarray) -> np.ndarray:
+        """Hold ``tau`` [N m] and return the arm's joint accelerations under it now
+        [rad/s^2], shape (7,), without advancing time (``mj_forward``)."""
+        self._hold(tau)
+        self._data.ctrl[self._ctrl_ids] = self._tau
+        mujoco.mj_forward(self._model, self._data)
+        return self._data.qacc[self._qvel_adr].copy()
+
+    def advance(self, seconds: float, tau: np.ndarray) -> Status:
+        """Simulate ``seconds`` (any duration >= 0) under the torque ``tau`` [N m], shape (7,).
+
+        For event-timed emulation (the CAN emulator's clock pacing: the arm's
+        state at the instant of each bus frame). The duration is split into
+        ``n = ceil(seconds / physics_dt)`` equal MuJoCo steps, so no step is
+        longer than the one the scene is stable at. Simulated time is then no
+        longer a whole number of periods; do not mix with :meth:`write` in
+        one simulation. Lockstep only.
+        """
+        if self.realtime:
+            raise LifecycleError("sim: advance() is for a lockstep simulation")
+        if self.fault is not None:
+            return Status.ERROR
+        self._hold(tau)
+        if self.fault is not None or not seconds > 0.0:
+            return self.read_status()
+        m, d = self._model, self._data
+        d.ctrl[self._ctrl_ids] = self._tau
+        n = max(1, math.ceil(seconds / self.physics_dt - 1e-9))
+        m.opt.timestep = seconds / n
+        try:
+            for _ in range(n):
+                mujoco.mj_step(m, d)
+                problem = self._monitor.check()
+                if problem is not None:
+                    self._declare_unstable(problem)
+                    return Status.ERROR
+        finally:
+            m.opt.timestep = self.physics_dt
+        self._capture()
+        return Status.OK
 
     # -- simulation ---------------------------------------------------------------------
     def _step_periods(self, periods: int) -> bool:

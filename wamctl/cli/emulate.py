@@ -111,9 +111,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="scene: a name (stand = default, ballcup), module:callable or an MJCF file")
     group.add_argument("--period", type=period_seconds, default=0.002,
                        help="simulated time per torque pair / clock tick [s] (default 0.002)")
-    group.add_argument("--pacing", choices=("torque", "clock"), default="torque",
-                       help="torque: one period per received torque pair (lockstep with the host, "
-                            "default); clock: the wall clock")
+    group.add_argument("--pacing", choices=("torque", "clock"), default="clock",
+                       help="clock (default): the arm moves on the wall clock, as a real one, and "
+                            "every frame is simulated at its bus timestamp; torque: one period "
+                            "per received torque pair (lockstep with the host, deterministic)")
     group.add_argument("--pose", choices=("home", "start"), default="home",
                        help="where the arm rests at power-up (default home, as a parked WAM)")
     group.add_argument("--zeroed", action="store_true",
