@@ -42,7 +42,7 @@ def _fake_run(n_ticks, work_ns, *, oversleep_ns=0, policy=OverrunPolicy()):
 
 
 @settings(max_examples=25, deadline=None)
-@given(start=st.integers(0, 60), burst=st.integers(2, 8), periods=st.floats(1.2, 6.0))
+@given(start=st.integers(0, 60), burst=st.integers(2, 8), periods=st.floats(1.2, 4.9))
 def test_a_burst_of_slow_ticks_is_stopped_two_ticks_after_it_starts(start, burst, periods):
     slow = set(range(start, start + burst))
     result, tap = _fake_run(100, lambda k: int(periods * PERIOD_NS) if k in slow else 300_000)
@@ -75,6 +75,25 @@ def test_three_late_releases_in_a_row_stop_the_arm_two_do_not():
     assert result.ok and result.stats.skipped_periods >= 16
 
 
+@settings(max_examples=20, deadline=None)
+@given(at=st.integers(1, 60), periods=st.floats(5.0, 40.0), late=st.booleans())
+def test_one_stall_of_five_periods_stops_the_arm_at_once(at, periods, late):
+    """A single release >= 5 periods late (or one tick's work that long): the arm ran
+    that long on its last torque; a lone hiccup of 4 periods is tolerated."""
+    stall = int(periods * PERIOD_NS)
+    if late:      # the tick before works so long that tick `at` is released that late
+        result, tap = _fake_run(100, lambda k: stall + PERIOD_NS if k == at - 1 else 100_000)
+    else:
+        result, tap = _fake_run(100, lambda k: stall if k == at - 1 else 100_000)
+    fault = result.fault
+    assert fault is not None and fault.quantity == "overrun" and fault.tick == at
+    assert "stalled" in fault.message and fault.value >= 5 * PERIOD and fault.limit == 5 * PERIOD
+    assert np.allclose(tap.record.torques[fault.tick],
+                       damping_stop_torque(DYN, tap.record.states[fault.tick]), atol=1e-12)
+    ok, _ = _fake_run(100, lambda k: 4 * PERIOD_NS if k == at - 1 else 100_000)
+    assert ok.ok
+
+
 def test_slow_ticks_on_the_lockstep_clock_are_no_overrun():
     """Simulated time waits for a slow tick: a loaded host must not fault a lockstep run."""
     import time
@@ -98,6 +117,8 @@ def test_without_a_policy_overruns_are_only_counted():
 def test_policy_values_are_validated():
     with pytest.raises(ValueError, match="slow_ticks"):
         OverrunPolicy(slow_ticks=0)
+    with pytest.raises(ValueError, match="stall_periods"):
+        OverrunPolicy(stall_periods=0.5)
 
 
 @pytest.mark.parametrize("scenario", loop_faults.SCENARIOS, ids=lambda s: s.__name__)

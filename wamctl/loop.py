@@ -46,6 +46,10 @@ arm. Two signs, each counted over consecutive ticks:
   overloaded host). A lone late release is a scheduling hiccup (under
   SCHED_OTHER a 4 ms time slice, a few per thousand ticks on a busy
   machine, now and then two in a row); ``late_releases = 3`` in a row is not.
+* *a stall*: one release at least ``stall_periods`` periods late (default 5:
+  10 ms at 500 Hz), or one tick's work that long: the arm has run that long
+  on its last torque, uncontrolled, and resuming with the error it built up
+  would jerk it. Stopped on that tick.
 
 On the tick that completes a burst the controller is not called and the
 damping stop goes out instead. The policy applies to the wall clock only: on
@@ -90,15 +94,20 @@ class OverrunPolicy:
         Consecutive ticks whose read .. write took >= one period.
     late_releases : int
         Consecutive ticks released >= one period late.
+    stall_periods : float
+        One release this many periods late, or one tick's work this long.
     """
 
     slow_ticks: int = 2
     late_releases: int = 3
+    stall_periods: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("slow_ticks", "late_releases"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"OverrunPolicy.{name} must be >= 1, got {getattr(self, name)!r}")
+        if not self.stall_periods >= 1:
+            raise ValueError(f"OverrunPolicy.stall_periods must be >= 1, got {self.stall_periods!r}")
 
 
 @dataclass
@@ -350,6 +359,7 @@ class ControlLoop:
         never = n_ticks + 1
         slow_limit = policy.slow_ticks if policy is not None else never
         late_limit = policy.late_releases if policy is not None else never
+        stall_ns = round(policy.stall_periods * period_ns) if policy is not None else 2 ** 62
         slow_in_a_row = late_in_a_row = 0
         executed = 0
         k = 0
@@ -365,7 +375,10 @@ class ControlLoop:
                         break
                     t1 = now_ns()
                     late_in_a_row = late_in_a_row + 1 if lateness[k] >= period_ns else 0
-                    if slow_in_a_row >= slow_limit:  # tau_cmd keeps the last command
+                    if lateness[k] >= stall_ns or (k and whole[k - 1] >= stall_ns):
+                        fault = Fault.stall(k, state.t, max(lateness[k], whole[k - 1] if k else 0) / 1e9,
+                                            stall_ns / 1e9, late=bool(lateness[k] >= stall_ns))
+                    elif slow_in_a_row >= slow_limit:  # tau_cmd keeps the last command
                         fault = Fault.overrun(k, state.t, slow_in_a_row, whole[k - 1] / 1e9,
                                               self.period, late=False)
                     elif late_in_a_row >= late_limit:

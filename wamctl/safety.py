@@ -216,6 +216,15 @@ class Fault:
         return cls(tick, t, None, OVERRUN, float(seconds), float(period), message)
 
     @classmethod
+    def stall(cls, tick: int, t: float, seconds: float, limit: float, *, late: bool) -> "Fault":
+        """One tick was released ``seconds`` late (``late``) or its work took that long,
+        beyond ``limit`` [s]: the arm ran that long on its last torque. Quantity ``"overrun"``."""
+        what = f"released {seconds * 1e3:.3f} ms late" if late else f"took {seconds * 1e3:.3f} ms"
+        message = (f"control loop stalled: a tick {what} (limit {limit * 1e3:.3f} ms), so the arm ran "
+                   f"on its last torque that long; at t={t:.3f} s (tick {tick}); the arm was stopped")
+        return cls(tick, t, None, OVERRUN, float(seconds), float(limit), message)
+
+    @classmethod
     def from_backend(cls, tick: int, t: float, kind: str, message: str,
                      joint: int | None = None) -> "Fault":
         where = f"J{joint + 1} " if joint is not None else ""
