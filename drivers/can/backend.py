@@ -46,7 +46,8 @@ One control tick (``read`` then ``write``)::
 
 Velocity: the finite difference ``(q_k - q_{k-1}) / (t_k - t_{k-1})`` on the
 request times, filtered by a first-order low-pass ``omega / (s + omega)``
-(libbarrett: omega = 180 rad/s) discretised exactly for the measured step::
+(default omega = 1000 rad/s, see :data:`VELOCITY_CUTOFF`; libbarrett: 180)
+discretised exactly for the measured step::
 
     dq_k = dq_{k-1} + (1 - exp(-omega dt)) (v_k - dq_{k-1})
 
@@ -122,12 +123,23 @@ REPLY_TIMEOUT_FRACTION = 0.5
 #: environment variable that may raise it (see ``CanBackend(max_missed=)``).
 DEFAULT_MAX_MISSED = 2
 MAX_MISSED_VARIABLE = "WAMCTL_CAN_MAX_MISSED"
+#: Tries of a property GET before a puck counts as not answering (start-up,
+#: activation; never the cyclic GET P).
+QUERY_ATTEMPTS = 3
 #: Most frames taken from the receive queue without waiting, per drain or after
 #: a deadline: a full 1 Mbit/s bus carries ~15 frames per 2 ms tick, so this
 #: only bites when something floods the bus (which must not stall the loop).
 FRAME_BUDGET = 256
-#: libbarrett's joint velocity low-pass cut-off [rad/s] (``wam7w.conf``).
-VELOCITY_CUTOFF = 180.0
+#: Joint-velocity low-pass cut-off [rad/s]. libbarrett's ``wam7w.conf`` uses
+#: 180 rad/s, a 5.6 ms lag: the D term of SL's ball-in-a-cup gains then acts on a
+#: late velocity, and the built-in demo's imitation misses by 9.1 cm instead of
+#: 5.9 (the MuJoCo sim with that filter on its exact velocity: return 0.435 vs
+#: 0.704; at 1000 rad/s 0.696). One encoder count differenced over 2 ms is
+#: 0.014-0.05 rad/s (J2-J7), so at 1000 rad/s the noise it puts into the SL D
+#: term stays below 0.2 N m (J2) and 100 N m/s of torque rate.
+VELOCITY_CUTOFF = 1000.0
+#: libbarrett's value, for comparison and for controllers tuned on it.
+LIBBARRETT_VELOCITY_CUTOFF = 180.0
 #: Pause between successive wake-ups, so transceivers resetting together do
 #: not drive the host bus-off [s] (libbarrett ``TURN_OFF_TIME``).
 WAKE_STAGGER = 0.010
@@ -331,7 +343,7 @@ class CanBackend(Backend):
     transmission : protocol.Transmission
         Joint <-> motor maps (check ``j2mp`` against the robot's own config).
     velocity_cutoff : float
-        Joint-velocity low-pass cut-off [rad/s].
+        Joint-velocity low-pass cut-off [rad/s] (default :data:`VELOCITY_CUTOFF`).
     probe_timeout, wake_time, query_timeout, activate_timeout : float
         Start-up waits [s]: for the STAT probe, after waking, for each property
         reply, and for the operator's Shift+Activate.
@@ -727,27 +739,39 @@ class CanBackend(Backend):
         return p.property_id(table, name)
 
     def _query(self, nodes: Iterable[int], name: str, timeout: float | None = None,
-               *, require: bool = True) -> dict[int, int]:
-        """GET ``name`` from each node (one outstanding request per puck) -> {node: value}."""
+               *, require: bool = True, attempts: int = QUERY_ATTEMPTS) -> dict[int, int]:
+        """GET ``name`` from each node (one outstanding request per puck) -> {node: value}.
+
+        A node that has not answered within ``timeout`` is asked again, up to
+        ``attempts`` times in all (a GET changes nothing, and one lost to a
+        stalled host must not pass for a missing puck); the STAT scan of empty
+        node IDs passes ``attempts=1``.
+        """
         nodes = list(nodes)
-        keys = {node: (node, self._prop(node, name)) for node in nodes}
-        for key in keys.values():
-            self._pending[key] = None
-        try:
-            for node, (_, prop) in keys.items():
-                self._send(p.encode_id(p.HOST_ID, node), p.encode_get(prop))
-            deadline = time.monotonic() + (self.query_timeout if timeout is None else timeout)
-            self._wait(lambda: all(self._pending[k] is not None for k in keys.values()), deadline)
-            self._raise_if_tripped()
-            values = {node: self._pending[key] for node, key in keys.items()}
-        finally:
+        wait = self.query_timeout if timeout is None else timeout
+        values: dict[int, int | None] = {node: None for node in nodes}
+        for _ in range(max(1, attempts)):
+            missing = [node for node, value in values.items() if value is None]
+            if not missing:
+                break
+            keys = {node: (node, self._prop(node, name)) for node in missing}
             for key in keys.values():
-                self._pending.pop(key, None)
+                self._pending[key] = None
+            try:
+                for node, (_, prop) in keys.items():
+                    self._send(p.encode_id(p.HOST_ID, node), p.encode_get(prop))
+                self._wait(lambda: all(self._pending[k] is not None for k in keys.values()),
+                           time.monotonic() + wait)
+                self._raise_if_tripped()
+                values.update({node: self._pending[key] for node, key in keys.items()})
+            finally:
+                for key in keys.values():
+                    self._pending.pop(key, None)
         missing = [node for node, value in values.items() if value is None]
         if require and missing:
             raise CommunicationError(
                 f"can: puck(s) {', '.join(map(str, missing))} did not answer GET {name} within "
-                f"{1e3 * (self.query_timeout if timeout is None else timeout):.0f} ms")
+                f"{1e3 * wait:.0f} ms ({max(1, attempts)} tries)")
         return {node: value for node, value in values.items() if value is not None}
 
     def _set(self, node: int, name: str, value: int) -> None:
@@ -784,7 +808,10 @@ class CanBackend(Backend):
         self._drain()
         required = (*p.WAM_PUCK_IDS, p.SAFETY_PUCK_ID)
         status = self._query(range(p.MIN_NODE_ID, p.MAX_NODE_ID + 1), "STAT",
-                             self.probe_timeout, require=False)
+                             self.probe_timeout, require=False, attempts=1)
+        absent = [n for n in (*p.WAM_PUCK_IDS, p.SAFETY_PUCK_ID) if n not in status]
+        if absent:   # a required puck may have been slow once: ask it again
+            status.update(self._query(absent, "STAT", self.probe_timeout, require=False))
         missing = [n for n in required if n not in status]
         if missing:
             found = ", ".join(map(str, sorted(status))) or "none"
@@ -940,11 +967,12 @@ class CanBackend(Backend):
 
     def _activate(self) -> None:
         self._drain()
-        status = self._query(p.WAM_PUCK_IDS, "STAT", require=False)
-        asleep = [n for n in p.WAM_PUCK_IDS if status.get(n) != p.PuckStatus.READY]
+        status = self._query(p.WAM_PUCK_IDS, "STAT")
+        asleep = [n for n in p.WAM_PUCK_IDS if status[n] != p.PuckStatus.READY]
         if asleep:
-            raise BackendError(f"can: puck(s) {', '.join(map(str, asleep))} are not ready (after an "
-                               f"E-stop the pucks reset): close and open the backend again")
+            raise BackendError(f"can: puck(s) {', '.join(map(str, asleep))} are not ready (STAT = "
+                               f"{', '.join(str(status[n]) for n in asleep)}; after an E-stop the "
+                               f"pucks reset): close and open the backend again")
         mode = self._read_safety_mode()
         if mode is p.SafetyMode.ESTOP:
             raise BackendError("can: the E-stop is engaged; release it and press Shift+Idle, "
