@@ -96,12 +96,17 @@ def add_can_arguments(parser: argparse.ArgumentParser, *, host: bool = True) -> 
                                 "the period: 1 ms at 500 Hz; a real bus answers in ~0.9 ms). A "
                                 "software bus between processes may need more; it must stay below "
                                 "the period")
+        group.add_argument("--velocity-cutoff", type=number_in(float, 1.0, unit="rad/s"),
+                           default=argparse.SUPPRESS, metavar="RAD_S",
+                           help="low-pass cut-off of the joint velocity from encoder counts "
+                                "(default 1000; libbarrett's 180 lags 5.6 ms, which SL's "
+                                "ball-in-a-cup D gains do not tolerate)")
 
 
 def can_options(args: argparse.Namespace) -> dict[str, Any]:
     """The CAN options the user gave explicitly (python-can fills in the rest)."""
     return {k: getattr(args, k) for k in ("interface", "channel", "bitrate", "ball_udp", "max_missed",
-                                         "reply_timeout")
+                                         "reply_timeout", "velocity_cutoff")
             if hasattr(args, k)}
 
 
