@@ -45,7 +45,11 @@ class Emulator:
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(
             [str(PROJECT), *filter(None, [os.environ.get("PYTHONPATH")])])}
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcan", "-c", CHANNEL, "--activate"],
+            # torque pacing: in the slow guest the arm must not run on between ticks
+            # (the protocol is under test); the emulated operator re-activates the
+            # WAM after each fault, which demotes it to Shift-idle
+            [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcan", "-c", CHANNEL, "--activate",
+             "--pacing", "torque", "--auto-activate", "0.5"],
             stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self._log, cwd=workdir,
             env=env, text=True)
 
@@ -150,15 +154,15 @@ def test_faults_across_processes(emulator):
         assert ticks_to_fault(backend, q_ref) <= 2
         assert backend.fault.kind == "puck_silent" and backend.fault.joint == 2
         emulator.command("answer:3", "puck 3 answers again")
-        backend.deactivate()
-        backend.activate()
+        backend.idle()                # as the loop does: the safety puck is now Shift-idle
+        backend.activate()            # ... until the (emulated) operator's Shift+Activate
         assert hold(backend, q_ref, 20) is Status.OK, backend.fault
 
         # an error frame travels through the kernel's vcan and error-filter path
         emulator.command("error_frame", "sent an error frame")
         assert ticks_to_fault(backend, q_ref) == 1
         assert backend.fault.kind == "error_frame"
-        backend.deactivate()
+        backend.idle()
         backend.activate()
         assert hold(backend, q_ref, 20) is Status.OK, backend.fault
 
