@@ -224,6 +224,28 @@ def test_the_hold_integral_is_what_brings_the_arm_to_y0():
     assert errors["pd"] > 3e-3 and errors["pi"] < 0.5e-3, errors
 
 
+def test_the_hardware_start_waits_for_the_ball_to_hang_below_the_cup():
+    """A caught ball must be taken out before the next rollout (it would score 0 and
+    count as a success): the start says so, and gives up naming it."""
+    import mujoco
+
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    inner = create_backend("sim", scene=build_spec())
+    with SimAsRobot(inner) as robot_like:
+        inner.reset(dmp.y0)
+        model, data = inner.model, inner.data
+        string = [j for j in range(model.njnt) if not model.joint(j).name.startswith("j")]
+        data.qpos[model.jnt_qposadr[string[0]]] = np.pi          # the ball up in the cup
+        mujoco.mj_forward(model, data)
+        said = []
+        runner = BallCupEpisode(robot_like, dmp, settings=EpisodeSettings(settle_timeout=1.0),
+                                notify=said.append)
+        with pytest.raises(BackendError, match="take the ball out of the cup"):
+            runner.go_to_start()
+        assert len(said) == 1 and "not hanging below the cup" in said[0]
+
+
 def test_a_backend_without_a_ball_is_refused():
     demo = Demonstration.load(DEFAULT_DEMO)
     dmp = DMP.from_dict(demo.dmp)

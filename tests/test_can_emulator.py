@@ -509,6 +509,32 @@ def _kicked_ballcup_arm(assistant: BallAssistant | None) -> tuple[MujocoArm, np.
     return arm, hanging
 
 
+def _ball_in_the_cup(arm: MujocoArm) -> None:
+    """Fold the string up over its anchor: the ball lies in (or over) the cup, at rest."""
+    import mujoco
+
+    data = arm._sim.data
+    data.qpos[arm._string_qpos[0]] = np.pi      # first hinge: the string points up
+    data.qvel[arm._other_dof] = 0.0
+    mujoco.mj_forward(arm._sim.model, data)
+
+
+@pytest.mark.parametrize("helper", [None, BallAssistant()], ids=["nobody", "assistant"])
+def test_the_assistant_takes_a_caught_ball_out_of_the_cup(helper):
+    arm = MujocoArm(scene=resolve_scene("ballcup"), q0=START, assistant=helper)
+    hanging = arm.ball_position().copy()
+    assert arm.ball_hangs()
+    _ball_in_the_cup(arm)
+    assert not arm.ball_hangs() and arm.ball_position()[2] > hanging[2] + 0.3
+    balls, _ = _hold_or_swing(arm, ArmDynamics(), 2.0)
+    if helper is None:        # nobody empties the cup: the next rollout would start with it caught
+        assert not arm.ball_hangs() and arm.balls_taken_out == 0
+    else:                     # once the arm has been still 0.3 s, out and hanging still again
+        assert arm.balls_taken_out == 1 and arm.ball_hangs()
+        np.testing.assert_allclose(balls[-1], hanging, atol=0.005)
+    arm.close()
+
+
 def test_the_assistant_stops_the_swinging_ball_below_the_cup_once_the_arm_is_still():
     dynamics = ArmDynamics()
     period = 0.002

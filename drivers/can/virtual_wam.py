@@ -187,7 +187,11 @@ class BallAssistant:
     * it lets go at the first period in which any joint moves faster than
       :attr:`arm_moving_speed` [rad/s] or strays more than
       :attr:`arm_still_angle` from where it took hold, so a
-      rollout's swing is pure physics, the same as ``--backend sim``.
+      rollout's swing is pure physics, the same as ``--backend sim``;
+    * a ball that is not hanging below the cup when he takes hold (it was
+      caught, or lies over the rim) he lifts out and lets hang: the string is
+      put back to its initial shape, at rest, as the person at the real robot
+      empties the cup before the next rollout.
     """
 
     arm_still_angle: float = 0.01
@@ -243,6 +247,35 @@ class MujocoArm:
         self._ddq = np.zeros(N_JOINTS)   # joint accelerations under the torques held now
         self._grip = 0.0
         self._anchor: np.ndarray | None = None
+        # the string's joints: at their initial values the ball hangs below the cup
+        arm_joints = set(model.dof_jntid[self._dof].tolist())
+        bounds = [*model.jnt_qposadr.tolist(), model.nq]
+        self._string_qpos = np.array([i for j in range(model.njnt) if j not in arm_joints
+                                      for i in range(bounds[j], bounds[j + 1])], dtype=int)
+        self._ball_hang = 0.0   # how far below the string's anchor the ball hangs [m]
+        self.balls_taken_out = 0
+        if self._string_bodies.size and self._sim.ball_position() is not None:
+            anchor = self._data.xpos[self._string_bodies[0]]
+            self._ball_hang = float(anchor[2] - self._sim.ball_position()[2])
+
+    def ball_hangs(self) -> bool:
+        """The ball is below the string's anchor by at least half its hanging depth
+        (not in the cup, not flung over it); True for a scene without a ball."""
+        if self._ball_hang <= 0.0:
+            return True
+        anchor = self._data.xpos[self._string_bodies[0]]
+        return bool(anchor[2] - self._sim.ball_position()[2] >= 0.5 * self._ball_hang)
+
+    def _take_ball_out(self) -> None:
+        """The assistant lifts the ball out of the cup and lets it hang: the string's
+        joints back to their initial values, at rest (the arm is not touched)."""
+        import mujoco
+
+        data, model = self._data, self._sim.model
+        data.qpos[self._string_qpos] = model.qpos0[self._string_qpos]
+        data.qvel[self._other_dof] = 0.0
+        mujoco.mj_forward(model, data)
+        self.balls_taken_out += 1
 
     def joint_positions(self) -> np.ndarray:
         return self._sim.read().q
@@ -297,6 +330,8 @@ class MujocoArm:
             self._still_time += seconds
         gripping = self._still_time - helper.arm_still_time
         self.assisting = gripping >= 0.0
+        if self.assisting and not self.ball_hangs():
+            self._take_ball_out()
         grip = min(1.0, gripping / helper.grip_time) if self.assisting and helper.grip_time > 0 else \
             float(self.assisting)
         if grip > 0.0 or self._grip > 0.0:

@@ -194,9 +194,10 @@ class BallCupEpisode:
         hold = PoseHold(self.dynamics, self.dmp.y0, **self._gains)
         needed = max(1, int(round(s.ball_still_time / period)))
         limit = int(math.ceil(s.settle_timeout / period))
-        state: dict[str, Any] = {"last": None, "still": 0}   # last position, still ticks in a row
+        state: dict[str, Any] = {"last": None, "still": 0, "q": None}   # still: ticks in a row
 
-        def watch(tick: int, _: JointState) -> None:
+        def watch(tick: int, joints: JointState) -> None:
+            state["q"] = joints.q
             position = self.backend.ball_position()
             if position is None or not np.all(np.isfinite(position)):
                 state["still"] = 0
@@ -209,19 +210,37 @@ class BallCupEpisode:
         # integral carries over the chunks (one controller, reset only once)
         chunk = needed
         waited = 0
+        told = False
+        depth = 0.0
         while waited < limit:
             self.loop.run(hold, chunk, on_tick=watch).raise_for_fault()
             hold.keep_integral = True
             waited += chunk
-            if state["still"] >= needed and float(np.max(np.abs(hold.error))) <= s.start_tolerance:
+            depth = self._ball_depth(state["q"], state["last"])
+            hanging = depth >= 0.5 * self.config.string_length
+            if not hanging and not told:
+                self.notify(f"the ball is not hanging below the cup (it is {100 * -depth:+.1f} cm above "
+                            f"the cup's bottom): take it out of the cup and let it hang")
+                told = True
+            if state["still"] >= needed and hanging and \
+                    float(np.max(np.abs(hold.error))) <= s.start_tolerance:
                 return waited * period
         worst = int(np.argmax(np.abs(hold.error)))
         raise BackendError(f"the arm did not settle at the start pose within {s.settle_timeout} s: "
                            f"J{worst + 1} is {1e3 * hold.error[worst]:+.2f} mrad from y0 (tolerance "
                            f"{1e3 * s.start_tolerance:.2f} mrad), the ball "
                            f"{'still' if state['still'] >= needed else 'moving'} (still below "
-                           f"{s.ball_still_speed} m/s for {s.ball_still_time} s needed); steady the "
-                           f"ball by hand, check the ball tracker or raise start_tolerance")
+                           f"{s.ball_still_speed} m/s for {s.ball_still_time} s needed) and "
+                           f"{100 * depth:.1f} cm below the cup's bottom (at least "
+                           f"{50 * self.config.string_length:.0f} cm needed); take the ball out of "
+                           f"the cup, steady it by hand, check the ball tracker or raise start_tolerance")
+
+    def _ball_depth(self, q: np.ndarray | None, ball: np.ndarray | None) -> float:
+        """How far the ball is below the cup's bottom [m] (negative: above; -inf: unknown)."""
+        if q is None or ball is None or not np.all(np.isfinite(ball)):
+            return -math.inf
+        bottom = self.cup.path(np.asarray(q, dtype=float)[None, :]).bottom[0]
+        return float(bottom[2] - ball[2])
 
     # -- one rollout -------------------------------------------------------------------------
     def run_episode(self, params: np.ndarray, *, noise: np.ndarray | None = None,
