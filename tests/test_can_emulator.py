@@ -27,7 +27,7 @@ from wamctl.backend import Status
 from wamctl.cli import emulate as emulate_cli
 from wamctl.dynamics import ArmDynamics
 from wamctl.errors import ConfigError
-from wamctl.robot import KD_SL, KP_SL, N_JOINTS, START
+from wamctl.robot import HOME, KD_SL, KP_SL, N_JOINTS, START
 
 OPTIONS = dict(zeroing="home", wake_time=0.02, reply_timeout=0.05, query_timeout=0.2,
                probe_timeout=0.1, activate_timeout=2.0)
@@ -586,3 +586,14 @@ def test_emulate_brings_the_assistant_for_ball_scenes_only(monkeypatch):
         monkeypatch.setattr(sys, "stdin", None)
         assert args.func(args) == 0
         assert (made[-1].assistant is not None) is expected, flags
+
+
+def test_the_hanging_test_does_not_depend_on_the_pose_at_power_up():
+    """Powered up at home (folded, the cup on its side) the emulator still knows how far
+    below the cup a hanging ball is: from the string's length, not from that pose."""
+    arm = MujocoArm(scene=resolve_scene("ballcup"), q0=HOME, assistant=BallAssistant())
+    arm._sim.reset(START)                 # the arm at the start pose, the string straight down
+    assert arm.ball_hangs()
+    _ball_in_the_cup(arm)
+    assert not arm.ball_hangs()
+    arm.close()

@@ -252,15 +252,15 @@ class MujocoArm:
         bounds = [*model.jnt_qposadr.tolist(), model.nq]
         self._string_qpos = np.array([i for j in range(model.njnt) if j not in arm_joints
                                       for i in range(bounds[j], bounds[j + 1])], dtype=int)
-        self._ball_hang = 0.0   # how far below the string's anchor the ball hangs [m]
+        self._ball_hang = 0.0   # string straight: anchor to ball [m] (whatever the pose)
         self.balls_taken_out = 0
         if self._string_bodies.size and self._sim.ball_position() is not None:
             anchor = self._data.xpos[self._string_bodies[0]]
-            self._ball_hang = float(anchor[2] - self._sim.ball_position()[2])
+            self._ball_hang = float(np.linalg.norm(anchor - self._sim.ball_position()))
 
     def ball_hangs(self) -> bool:
-        """The ball is below the string's anchor by at least half its hanging depth
-        (not in the cup, not flung over it); True for a scene without a ball."""
+        """The ball is below the string's anchor by at least half the straight
+        string's length (not in the cup, not flung over it); True without a ball."""
         if self._ball_hang <= 0.0:
             return True
         anchor = self._data.xpos[self._string_bodies[0]]
