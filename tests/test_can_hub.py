@@ -331,3 +331,28 @@ def test_the_can_backend_runs_the_virtual_wam_over_the_hub_and_sees_injected_bus
         backend._given_bus.shutdown()
         wam.stop()
         wam_bus.shutdown()
+
+
+def test_frames_are_stamped_when_the_kernel_got_them_not_when_the_hub_did(hub):
+    """A hub held up by the scheduler does not shift the timestamps: a frame carries
+    the time its sender's bytes arrived (SO_TIMESTAMP), within a millisecond."""
+    sender, receiver = connect(hub), connect(hub)
+    try:
+        sender.send(can.Message(arbitration_id=0x1, data=b"\x00", is_extended_id=False))
+        receive(receiver, 1)                    # both past the handshake
+        original = hub._on_readable
+
+        def late(client):
+            time.sleep(0.05)                    # the hub gets to the bytes 50 ms late
+            original(client)
+
+        hub._on_readable = late
+        sent = time.time()
+        sender.send(can.Message(arbitration_id=0x123, data=b"\x01\x02", is_extended_id=False))
+        (msg,) = receive(receiver, 1)
+        arrived = time.time()
+        assert arrived - sent >= 0.05
+        assert abs(msg.timestamp - sent) < 1e-3, (msg.timestamp - sent, arrived - sent)
+    finally:
+        sender.shutdown()
+        receiver.shutdown()

@@ -24,7 +24,7 @@ The protocol (socketcand's ASCII protocol, the subset python-can 4.6 speaks)
     client -> hub   < send ID DLC B0 B1 ... >       ID 3 hex digits (standard) or
                                                     8 (extended); DLC and bytes hex
     hub -> others   < frame ID SECS.USECS DATA >    DATA contiguous upper-case hex,
-                                                    the hub's receive time (wall clock)
+                                                    the kernel's receive time (wall clock)
     hub -> all      < error CLASS SECS.USECS >      an error frame (:meth:`CanHub.inject_error`)
     client -> hub   < echo >                        -> < echo >
 
@@ -41,6 +41,15 @@ with the error class as its ID, and a remote frame as a data frame without
 data). Error frames can still be put on a channel by the hub itself
 (:meth:`CanHub.inject_error`, or ``error CHANNEL CLASS`` on the hub's stdin).
 
+Timestamps: a frame is stamped with the time the *kernel* received its bytes
+(``SO_TIMESTAMP`` on the client's socket, read with ``recvmsg``), which on
+loopback is the sender's send call, not the time this process got round to
+it: a hub delayed by the scheduler does not shift the stamps, so a receiver
+that simulates frames at their timestamps (``wamctl emulate``'s clock
+pacing) sees the bus as the sender drove it. The hub reads at most
+:data:`RECV_SIZE` bytes (a few frames) per call, as the stamp is the last
+segment's; without kernel stamps it falls back to its own clock.
+
 The hub binds 127.0.0.1 only: nothing it relays leaves the machine. One
 thread multiplexes every client with :mod:`selectors`; sockets have
 ``TCP_NODELAY`` and re-armed ``TCP_QUICKACK``, so neither end's Nagle
@@ -55,6 +64,7 @@ import re
 import selectors
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -69,7 +79,10 @@ DEFAULT_PORT = 29536
 #: rawmode ``< ok >`` [s] (see the module docstring).
 JOIN_GRACE = 0.05
 #: Bytes read per ``recv``.
-RECV_SIZE = 65536
+RECV_SIZE = 160
+#: ``SO_TIMESTAMP`` (Linux asm-generic value where the socket module lacks it).
+SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)
+_TIMEVAL = struct.Struct("@qq")
 #: Longest command accepted; python-can drops incomplete messages over 200 chars.
 MAX_COMMAND = 256
 #: Bytes queued for one slow client before its frames are dropped (an overrun,
@@ -309,6 +322,10 @@ class CanHub:
                 self._log(f"accept failed: {err}")
                 return
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMP, 1)
+            except OSError:
+                pass      # no kernel stamps here: the hub's clock is used
             sock.setblocking(False)
             client = _Client(sock, f"{host}:{port}")
             self._clients[sock] = client
@@ -336,7 +353,7 @@ class CanHub:
 
     def _on_readable(self, client: _Client) -> None:
         try:
-            chunk = client.sock.recv(RECV_SIZE)
+            chunk, ancillary, _, _ = client.sock.recvmsg(RECV_SIZE, _ANCILLARY_SIZE)
         except (BlockingIOError, InterruptedError):
             return
         except OSError as err:
@@ -347,7 +364,7 @@ class CanHub:
             return
         _quickack(client.sock)
         client.inbox += chunk
-        now = time.time()
+        now = _kernel_time(ancillary)
         touched: set[_Client] = {client}
         inbox = client.inbox
         start = 0
@@ -455,6 +472,18 @@ class CanHub:
             pass
         client.sock.close()
         self._log(f"{client.peer} left{f' {client.channel}' if client.channel else ''}: {reason}")
+
+
+_ANCILLARY_SIZE = socket.CMSG_SPACE(_TIMEVAL.size)
+
+
+def _kernel_time(ancillary: list[tuple[int, int, bytes]]) -> float:
+    """The kernel's receive time of the bytes just read (wall clock), else now."""
+    for level, kind, data in ancillary:
+        if level == socket.SOL_SOCKET and kind == SO_TIMESTAMP and len(data) >= _TIMEVAL.size:
+            seconds, microseconds = _TIMEVAL.unpack_from(data)
+            return seconds + 1e-6 * microseconds
+    return time.time()
 
 
 def _quickack(sock: socket.socket) -> None:
