@@ -180,6 +180,22 @@ def test_a_transient_fault_repeats_the_rollout_with_the_same_parameters(imitatio
     np.testing.assert_array_equal(result.rewards, imitation.rewards)
 
 
+def test_any_fault_in_the_start_phase_is_retried():
+    """The move to y0 and the hold run no parameters: even a fault that would fail a
+    movement (here a backend fault of kind 'unstable') only repeats the start."""
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    inner = create_backend("sim", scene=build_spec())
+    with SimAsRobot(inner) as robot_like:
+        inner.reset(robot.START)
+        hits = glitch(robot_like, lambda n: n == 200, kind="unstable")
+        runner = BallCupEpisode(robot_like, dmp, notify=lambda _: None)
+        result = runner.run_episode(dmp.get_params())
+    assert hits == [200] and not result.failed
+    (lost,) = result.info["lost_attempts"]
+    assert lost["phase"] == "start" and lost["quantity"] == "unstable"
+
+
 def test_a_fault_of_the_motion_is_a_failed_rollout_not_a_retry():
     ep, _ = simulated_episode()
     try:

@@ -29,7 +29,9 @@ and its fault is in the result's ``info``. A rollout stopped by a fault that
 says nothing about θ (:data:`~wamctl.safety.TRANSIENT_FAULTS`: the host ran
 late, replies went missing, the pendant's Shift-idle) is **run again** with
 the same θ and exploration, up to :attr:`EpisodeSettings.attempts` times in
-all; the lost attempts are listed in ``info["lost_attempts"]``. On the WAM the
+all; the lost attempts are listed in ``info["lost_attempts"]``. A fault in the
+start phase (the move to ``y0`` and the hold), which runs no parameters, is
+retried whatever it was (but Ctrl-C). On the WAM the
 fault demoted the safety puck, so each new attempt waits for the operator's
 Shift+Activate. A rollout the operator stops (Ctrl-C: the loop brings the
 arm to rest) raises ``KeyboardInterrupt`` instead: it is not stored.
@@ -270,7 +272,9 @@ class BallCupEpisode:
             try:
                 start_info = self.go_to_start()
             except SafetyFault as err:
-                if err.fault.quantity not in TRANSIENT_FAULTS or attempt == settings.attempts:
+                # the start (move, hold) runs no parameters: whatever stopped it says
+                # nothing about θ (a limit tripped there, e.g. by a glitch, is retried too)
+                if err.fault.quantity == INTERRUPTED or attempt == settings.attempts:
                     raise
                 self._lose(lost, "start", err.fault, attempt)
                 continue
