@@ -58,6 +58,8 @@ def test_learn_writes_the_run_directory(full_run):
     assert (full_run / "returns.png").read_bytes()[:4] == b"\x89PNG"
     config = json.loads((full_run / "config.json").read_text())
     assert config["hyper"]["sigma_per_joint"] and config["dmp"]["n_basis"] == 31
+    assert config["episode"] == {"hold": 1.0, "attempts": 3}
+    assert summary["lost_attempts"] == 0 and summary["failed"] == []
 
 
 def test_kill_9_then_resume_equals_the_uninterrupted_run(tmp_path, full_run):

@@ -67,6 +67,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                              "7 comma-separated (default: the task's, see tasks.ballcup)")
     parser.add_argument("--hold", type=positive_float, default=1.0,
                         help="seconds the final pose is held while the ball flies on (default 1)")
+    parser.add_argument("--attempts", type=positive_int, default=3,
+                        help="tries per rollout when faults that are not the motion's stop it (a "
+                             "stall, missed replies, Shift-idle; on the WAM each waits for "
+                             "Shift+Activate); then the run stops and can be resumed (default 3)")
     parser.add_argument("--view", action="store_true",
                         help="sim only: watch in MuJoCo's viewer (needs a display)")
     parser.set_defaults(func=run)
@@ -93,7 +97,7 @@ def new_config(args: argparse.Namespace) -> dict[str, Any]:
         "learner": DEFAULT_LEARNER,
         "hyper": {"sigma_per_joint": list(args.sigma or EXPLORATION_SIGMA), **POWER_HYPER},
         "backend": {"name": args.backend, **options},
-        "episode": {"hold": args.hold},
+        "episode": {"hold": args.hold, "attempts": args.attempts},
         "scene": demo.meta.get("scene"),
         "demo": {"path": str(demo_path), "meta": demo.meta},
         "dmp": demo.dmp,
