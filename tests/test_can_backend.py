@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 from drivers.can import CanBackend, HeldArm, VirtualWam
 from drivers.can import protocol as p
-from drivers.can.backend import CAN_ERR_ACK, CanStatistics
+from drivers.can.backend import CAN_ERR_ACK, LIBBARRETT_VELOCITY_CUTOFF, CanStatistics
 from drivers.can.virtual_wam import JOINT_ENCODER_COUNTS
 from wamctl.backend import Status, create_backend
 from wamctl.errors import BackendError, CommunicationError
@@ -197,7 +197,9 @@ def test_positions_round_trip_through_counts(rig, joint_encoders):
 
 def test_velocity_is_the_filtered_finite_difference(rig):
     rng = np.random.default_rng(4)
-    r = rig()
+    # the held arm reports where it is when the emulator's thread gets to a request,
+    # not at the request's instant: libbarrett's heavier filter averages that jitter
+    r = rig(velocity_cutoff=LIBBARRETT_VELOCITY_CUTOFF)
     r.backend.open()
     velocity = rng.uniform(-0.5, 0.5, N_JOINTS)
     r.arm.place(HOME, velocity)
@@ -292,6 +294,31 @@ def test_late_replies_are_told_from_silence(rig):
     assert r.backend.fault.kind == "late_reply" and r.backend.fault.joint == 5
     assert r.backend.stats.late_replies >= 1
     assert wait_for(lambda: torques_stopped(r.wam))
+
+
+def test_a_burst_of_late_replies_is_sampled_at_its_own_requests(rig):
+    """Replies held up for several ticks (a stalled emulator, a slow host) arrive in a
+    burst: each is the position at *its* request's instant, so the velocity of a
+    steadily moving arm stays steady (taking an old reply as fresh made it jump)."""
+    r = fault_rig(rig, reply_timeout=0.01, max_missed=6)
+    velocity = np.full(N_JOINTS, 0.5)
+    r.arm.place(r.backend.read().q, velocity)
+    seen = []
+    for k in range(40):
+        if k == 15:
+            for node in range(1, 8):
+                r.wam.delay_replies(node, 0.05)       # 2.5 ticks late ...
+        if k == 19:
+            for node in range(1, 8):
+                r.wam.delay_replies(node, 0.0)        # ... for 4 ticks
+        start = time.monotonic()
+        assert tick(r.backend) is Status.OK, r.backend.fault
+        seen.append(r.backend.read_status() is Status.OK and r.backend._state.dq.copy())
+        time.sleep(max(0.0, 0.02 - (time.monotonic() - start)))
+    assert r.backend.stats.late_replies >= 7 * 3
+    dq = np.array(seen[5:])
+    err = np.abs(dq - velocity).max(axis=1)
+    assert np.all(err < 0.1), np.round(err, 3)
 
 
 def test_idle_with_a_sparser_poll_is_detected_within_k_plus_one_ticks(rig):

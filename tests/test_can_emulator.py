@@ -526,10 +526,12 @@ def test_the_assistant_takes_a_caught_ball_out_of_the_cup(helper):
     assert arm.ball_hangs()
     _ball_in_the_cup(arm)
     assert not arm.ball_hangs() and arm.ball_position()[2] > hanging[2] + 0.3
-    balls, _ = _hold_or_swing(arm, ArmDynamics(), 2.0)
+    balls, _ = _hold_or_swing(arm, ArmDynamics(), 1.2)
+    assert not arm.ball_hangs() and arm.balls_taken_out == 0   # never within a rollout's hold
+    balls, _ = _hold_or_swing(arm, ArmDynamics(), 1.3, t0=1.2)
     if helper is None:        # nobody empties the cup: the next rollout would start with it caught
         assert not arm.ball_hangs() and arm.balls_taken_out == 0
-    else:                     # once the arm has been still 0.3 s, out and hanging still again
+    else:                     # once the arm has been still 1.5 s, out and hanging still again
         assert arm.balls_taken_out == 1 and arm.ball_hangs()
         np.testing.assert_allclose(balls[-1], hanging, atol=0.005)
     arm.close()
@@ -541,19 +543,22 @@ def test_the_assistant_stops_the_swinging_ball_below_the_cup_once_the_arm_is_sti
     speeds = {}
     for helper in (None, BallAssistant()):
         arm, hanging = _kicked_ballcup_arm(helper)
-        balls, assisting = _hold_or_swing(arm, dynamics, 2.0)
+        balls, assisting = _hold_or_swing(arm, dynamics, 3.5)
         speeds[helper is not None] = np.linalg.norm(np.diff(balls, axis=0), axis=1) / period
         if helper is not None:
-            # still within 0.3 s + a few ticks of the kick, at rest 1.5 s later, where it hangs
-            assert assisting[int(0.45 / period)]
-            assert np.all(speeds[True][int(1.5 / period):] < 0.02), speeds[True].max()
+            wait = helper.arm_still_time
+            # hands off for the first 1.5 s (a rollout's final hold), holding a few ticks
+            # later, the ball at rest 1.5 s after that, where it hangs
+            assert not assisting[: int((wait - 0.05) / period)].any()
+            assert assisting[int((wait + 0.15) / period)]
+            assert np.all(speeds[True][int((wait + 1.5) / period):] < 0.02), speeds[True].max()
             np.testing.assert_allclose(balls[-1], hanging, atol=0.005)
             # the arm starts to move: the assistant lets go at once, the brake is off
             _, assisting = _hold_or_swing(arm, dynamics, 0.1, amplitude=0.3)
             assert not assisting[int(0.02 / period):].any()
             assert not np.any(arm._sim.data.xfrc_applied)
         arm.close()
-    assert speeds[False][int(1.5 / period):].max() > 0.1    # nobody steadies it: it swings on
+    assert speeds[False][int(3.0 / period):].max() > 0.1    # nobody steadies it: it swings on
 
 
 def test_the_assistant_never_touches_the_ball_while_the_arm_moves():

@@ -123,6 +123,9 @@ REPLY_TIMEOUT_FRACTION = 0.5
 #: environment variable that may raise it (see ``CanBackend(max_missed=)``).
 DEFAULT_MAX_MISSED = 2
 MAX_MISSED_VARIABLE = "WAMCTL_CAN_MAX_MISSED"
+#: Position requests whose times are kept, so a late reply is a sample at the
+#: instant its own request went out (a puck further behind is silent anyway).
+REQUEST_RING = 16
 #: Tries of a property GET before a puck counts as not answering (start-up,
 #: activation; never the cyclic GET P).
 QUERY_ATTEMPTS = 3
@@ -433,8 +436,14 @@ class CanBackend(Backend):
         self._late_seen = np.zeros(N_JOINTS, dtype=bool)
         #: missed the last window, its late reply not seen yet / this window's
         #: reply may be that late one (see "Missing replies" in the module docstring)
-        self._in_flight = np.zeros(N_JOINTS, dtype=bool)
-        self._maybe_old = np.zeros(N_JOINTS, dtype=bool)
+        #: requests each puck has not answered yet (pucks answer every request, in order)
+        self._owed = np.zeros(N_JOINTS, dtype=np.int64)
+        #: request number each motor's latest counts answer, and the request times
+        self._motor_request = np.full(N_JOINTS, -1, dtype=np.int64)
+        self._joint_request = np.full(N_JOINTS, -1, dtype=np.int64)
+        self._request_times = np.zeros(REQUEST_RING)
+        self._requests = 0
+        self._replied_in_window = np.zeros(N_JOINTS, dtype=bool)
         self._ticks = 0
         self._t_request = 0.0
         self._error_frames_seen = 0
@@ -565,30 +574,28 @@ class CanBackend(Backend):
             stats.last_receive_error = f"{type(err).__name__}: {err}"
 
     def _on_position(self, joint: int, data: bytes | bytearray) -> None:
+        """A position reply answers the oldest request this puck still owes (pucks
+        answer every request, in order): a late one is a sample at *its* request's
+        time, so a burst of late replies after a stall never reads as fresh."""
         if len(data) not in (p.POSITION_LENGTH, p.COMBINED_POSITION_LENGTH):
             self.stats.malformed += 1
             return
-        if not self._cycle_open:
+        owed = int(self._owed[joint])
+        if owed <= 0:
+            self.stats.duplicate_replies += 1     # no request outstanding: not ours
+            return
+        self._owed[joint] = owed - 1
+        self._take_counts(joint, data)
+        self._motor_request[joint] = self._requests - owed
+        if self._cycle_open:
+            self._replied_in_window[joint] = True
+        if owed == 1 and self._cycle_open:        # the answer to the current request
+            self._fresh[joint] = True
+            self._n_fresh += 1
+            self.stats.position_replies += 1
+        else:
             self.stats.late_replies += 1
             self._late_seen[joint] = True
-            self._in_flight[joint] = False    # the late reply is in: the next one is fresh
-            return
-        if self._fresh[joint]:
-            if not self._maybe_old[joint]:
-                self.stats.duplicate_replies += 1
-                return
-            # a second reply in one window: the first answered the previous request
-            self._maybe_old[joint] = False
-            self.stats.late_replies += 1
-            self._take_counts(joint, data)
-            return
-        self._take_counts(joint, data)
-        if self._in_flight[joint]:           # may be the previous request's late reply
-            self._in_flight[joint] = False
-            self._maybe_old[joint] = True
-        self._fresh[joint] = True
-        self._n_fresh += 1
-        self.stats.position_replies += 1
 
     def _take_counts(self, joint: int, data: bytes | bytearray) -> None:
         raw = p.decode_position(data)
@@ -956,7 +963,13 @@ class CanBackend(Backend):
         self._set(safety, "ZERO", ZEROED)
         self._have_counts[:] = False   # the counters jumped: do not unwrap across the jump
 
+    def _resync_replies(self) -> None:
+        """Forget what the pucks owe: replies still in flight now count as duplicates."""
+        self._owed[:] = 0
+        self._late_seen[:] = False
+
     def _first_cycle(self) -> None:
+        self._resync_replies()
         if not self._position_cycle(self.query_timeout) or self._fail_if_tripped():
             missing = [j + 1 for j in range(N_JOINTS) if not self._fresh[j]]
             raise CommunicationError(self.fault.message if self.fault else
@@ -991,7 +1004,7 @@ class CanBackend(Backend):
         self._pending_fault = None
         self._error_frames_seen = 0
         self._missed[:] = 0
-        self._late_seen[:] = False
+        self._resync_replies()
         # zero torques first, then torque mode (libbarrett's wrist programs set it per group)
         for can_id, _, _ in self._torque_frames:
             self._send(can_id, p.pack_torques([0, 0, 0, 0], self._t_prop))
@@ -1029,19 +1042,30 @@ class CanBackend(Backend):
     def _position_cycle(self, timeout: float) -> bool:
         """GET P to group 4 and collect the replies; True when all 7 arrived."""
         self._fresh[:] = False
-        self._maybe_old[:] = False
+        self._replied_in_window[:] = False
         self._n_fresh = 0
         self._cycle_open = True
         t_request = time.monotonic()
         sent = self._get_p is not None and self._send_message(self._get_p)
-        if sent and self._get_mode is not None and self._ticks % self.safety_poll_ticks == 0:
-            self._send_message(self._get_mode)
         if sent:
-            self._wait(lambda: self._n_fresh == N_JOINTS and not self._maybe_old.any(),
-                       t_request + timeout)
+            self._request_times[self._requests % REQUEST_RING] = t_request
+            self._requests += 1
+            # a puck further behind than the ring is not answering these requests
+            np.minimum(self._owed + 1, REQUEST_RING - 1, out=self._owed)
+            if self._get_mode is not None and self._ticks % self.safety_poll_ticks == 0:
+                self._send_message(self._get_mode)
+            self._wait(lambda: self._n_fresh == N_JOINTS, t_request + timeout)
+            # One request behind, yet it answered in this window: the request it
+            # seems to owe was lost (a bus error), not late - its reply was this one.
+            # (Were it late, its answer to this request comes too and, owed nothing,
+            # counts as a duplicate.)
+            lost = (self._owed == 1) & self._replied_in_window & ~self._fresh
+            if lost.any():
+                self._owed[lost] = 0
+                self._motor_request[lost] = self._requests - 1
+                self._fresh[lost] = True
+                self._n_fresh += int(lost.sum())
         self._cycle_open = False
-        # whose reply to this request may still come: the missing, and the maybe-old
-        np.logical_or(~self._fresh, self._maybe_old, out=self._in_flight)
         self._ticks += 1
         self.stats.cycles += 1
         self._t_request = t_request
@@ -1102,18 +1126,23 @@ class CanBackend(Backend):
         state = self._state
         theta_m = self._counts * self._rad_per_count
         q = self.transmission.m2jp @ theta_m
-        # q_j mixes the motors of its differential (J2/J3, J5/J6): it is a
-        # sample of this tick only if every one of them answered
-        motor_fresh = self._fresh & self._have_counts
-        fresh = ~np.any(self._joint_motors & ~motor_fresh, axis=1)
-        dt = t - self._t_sample
+        # q_j mixes the motors of its differential (J2/J3, J5/J6): a sample only if
+        # all of them answered the same request, newer than the joint's last one
+        requests = np.where(self._have_counts, self._motor_request, -1)
+        newest = np.where(self._joint_motors, requests[None, :], np.iinfo(np.int64).max).min(axis=1)
+        oldest = np.where(self._joint_motors, requests[None, :], -1).max(axis=1)
+        fresh = (newest == oldest) & (newest > self._joint_request) & (newest >= 0) \
+            & (newest > self._requests - REQUEST_RING)
+        sample_t = self._request_times[np.maximum(newest, 0) % REQUEST_RING]
+        dt = sample_t - self._t_sample
         update = fresh & self._velocity_primed & (dt > 0.0)
         if update.any():
             raw = (q[update] - self._q_sample[update]) / dt[update]
             gain = 1.0 - np.exp(-self.velocity_cutoff * dt[update])
             state.dq[update] += gain * (raw - state.dq[update])
         self._q_sample[fresh] = q[fresh]
-        self._t_sample[fresh] = t
+        self._t_sample[fresh] = sample_t[fresh]
+        self._joint_request[fresh] = newest[fresh]
         newly = fresh & ~self._velocity_primed
         state.dq[newly] = 0.0
         self._velocity_primed |= fresh

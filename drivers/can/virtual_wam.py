@@ -171,7 +171,9 @@ class BallAssistant:
       :attr:`arm_still_angle` [rad] from where it was :attr:`arm_still_time`
       [s] ago (a mean speed below ~0.01 rad/s; the instantaneous speed is no
       test, as the swinging ball itself shakes the held arm by ~0.05 rad/s);
-      then the assistant takes hold;
+      then the assistant takes hold. The default 1.5 s is longer than the
+      final hold of a rollout (``wamctl learn --hold``, default 1 s), so he
+      never touches the ball while a rollout's outcome is still open;
     * holding means a viscous force on every body of the string and the
       ball, against its velocity in the world, ``f_i = -m_i γ v_i``, the rate
       γ raised linearly from 0 to :attr:`damping_rate` [1/s] over
@@ -195,7 +197,7 @@ class BallAssistant:
     """
 
     arm_still_angle: float = 0.01
-    arm_still_time: float = 0.3
+    arm_still_time: float = 1.5
     arm_moving_speed: float = 0.1
     damping_rate: float = 10.0
     grip_time: float = 0.3
@@ -500,6 +502,8 @@ class VirtualMotorPuck:
     powered: bool = True
     silent: bool = False
     reply_delay: float = 0.0
+    #: when this puck's last delayed reply goes out (a puck answers in order)
+    reply_due: float = 0.0
     extra: dict[str, int] = field(default_factory=dict)
 
     def value(self, name: str, true_counts: int) -> int:
@@ -943,9 +947,11 @@ class VirtualWam:
             data = p.encode_position(counts)
         msg = can.Message(arbitration_id=p.reply_id(puck.node, p.Group.POSITION_REPLY), data=data,
                           is_extended_id=False)
-        if puck.reply_delay > 0.0:
-            heapq.heappush(self._scheduled, (time.monotonic() + puck.reply_delay,
-                                             next(self._sequence), msg))
+        now = time.monotonic()
+        if puck.reply_delay > 0.0 or puck.reply_due > now:
+            # in order: never before this puck's replies still waiting to go out
+            puck.reply_due = max(now + puck.reply_delay, puck.reply_due)
+            heapq.heappush(self._scheduled, (puck.reply_due, next(self._sequence), msg))
         else:
             self._send(msg)
 

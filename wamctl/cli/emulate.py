@@ -22,10 +22,11 @@ Faults (``--fault SPEC``, repeatable; ``@SECONDS`` delays it after start)::
     estop | idle | activate   pendant buttons
 
 With a ball in the scene (``--scene ballcup``) a lab assistant is emulated
-(``--no-assistant`` to dismiss him): once the arm has stood still for 0.3 s
-he brakes the swinging ball to rest below the cup, as a person does on the
-real robot between rollouts, and lets go as soon as the arm moves (see
-``drivers.can.virtual_wam.BallAssistant``).
+(``--no-assistant`` to dismiss him): once the arm has stood still for 1.5 s
+(``--assistant-wait``; longer than a rollout's final hold) he takes a caught
+ball out of the cup and brakes the swinging ball to rest below it, as a
+person does on the real robot between rollouts, and lets go as soon as the
+arm moves (see ``drivers.can.virtual_wam.BallAssistant``).
 
 The physics is imported from the MuJoCo backend (``drivers.sim``): the
 emulator is a driver, reached through this command only.
@@ -135,10 +136,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     group.add_argument("--fault", type=parse_fault, action="append", default=[], metavar="SPEC",
                        help="inject a fault, e.g. silent:3@5 or late:2:3@1 (see above); repeatable")
     group.add_argument("--assistant", action=argparse.BooleanOptionalAction, default=None,
-                       help="emulate the lab assistant who steadies the ball: once the arm has been "
-                            "still for 0.3 s, the string and ball are braked to rest below the cup "
+                       help="emulate the lab assistant who empties the cup and steadies the "
+                            "ball: once the arm has been still for --assistant-wait, a caught ball "
+                            "is taken out and the string and ball are braked to rest below the cup "
                             "(~1 s); never while the arm moves (default: on for a scene with a "
                             "ball, e.g. ballcup)")
+    group.add_argument("--assistant-wait", type=positive_float, default=None, metavar="SECONDS",
+                       help="how long the arm must be still before the assistant touches the ball "
+                            "(default 1.5; keep it longer than `wamctl learn --hold`, or he "
+                            "touches the ball while a rollout is still scored)")
     group.add_argument("--seconds", type=positive_float, default=None,
                        help="stop after this many seconds (default: until q / Ctrl-C)")
     parser.set_defaults(func=run)
@@ -164,8 +170,9 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"cannot open the CAN bus: {err}. On Linux: tools/setup-can.sh vcan0",
                           source="--interface/--channel", value=f"{interface}/{channel}") from err
     try:
-        physics = virtual_wam.MujocoArm(scene=scene, period=args.period, q0=q0,
-                                        assistant=virtual_wam.BallAssistant())
+        helper = (virtual_wam.BallAssistant() if args.assistant_wait is None
+                  else virtual_wam.BallAssistant(arm_still_time=args.assistant_wait))
+        physics = virtual_wam.MujocoArm(scene=scene, period=args.period, q0=q0, assistant=helper)
         if not (args.assistant if args.assistant is not None else physics.ball_position() is not None):
             physics.assistant = None
     except (ValueError, FileNotFoundError, TypeError) as err:
