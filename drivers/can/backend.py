@@ -51,19 +51,24 @@ discretised exactly for the measured step::
 
     dq_k = dq_{k-1} + (1 - exp(-omega dt)) (v_k - dq_{k-1})
 
-Missing replies: a joint is sampled in a tick only when every motor of its
-differential answered (J2/J3 share motors 2 and 3, J5/J6 motors 5 and 6; a
-mix of a fresh and a stale count is no position the arm ever had). A joint
-not sampled keeps its last q and dq, and its next sample is differenced
-against that last one over the real time between their requests
-(``dt = t_k - t_last``), so one missed reply neither jumps q nor spikes dq.
-A puck that missed a window may answer that request late, inside the next
-window and before its answer to the new request (replies are not numbered,
-but a puck answers in order): its first reply there is then only *maybe*
-fresh, and the window stays open, up to the deadline, for a second one, which
-replaces it. Taking the old reply as new (as before) made a one-period-old
-sample followed by a two-period jump: a dip and an overshoot of dq, and
-torque-rate trips of the PD loop on J2 (5315 and 5567 N m/s, limit 5000).
+Late and missing replies: replies carry no sequence number, but a puck
+answers every request, in order (CAN frames are acknowledged; a puck skips
+requests only while unpowered or in reset). So the backend counts, per puck,
+the requests it still owes, and a reply answers the oldest of them: it is the
+position at *that* request's instant (the last :data:`REQUEST_RING` request
+times are kept). A reply that answers an earlier request is *late* (counted,
+and a sample at its own time); only the answer to the current request is
+fresh. A joint is sampled when every motor of its differential (J2/J3 share
+motors 2 and 3, J5/J6 motors 5 and 6) has answered the same request, newer
+than the joint's last sample; otherwise it keeps its last q and dq. The
+velocity is differenced over the true time between the two requests, so a
+missed reply neither jumps q nor spikes dq, and a burst of late replies after
+a stall is a run of correctly timed samples. (Guessing instead - taking a
+reply in the window as fresh - made one-period-old samples followed by
+two-period jumps: dq dips and overshoots, and torque-rate stops on J2 at
+5200-7300 N m/s, limit 5000.) A puck that did skip a request stays one
+behind: its replies all count as late, and it faults as silent after
+``max_missed`` ticks, on the safe side; activation forgets what is owed.
 
 Faults (never raised from ``read``/``write``: :attr:`fault` is set, torques are
 zeroed, the pucks are put to IDLE and the safety puck demoted to Shift-idle at
@@ -443,7 +448,7 @@ class CanBackend(Backend):
         self._joint_request = np.full(N_JOINTS, -1, dtype=np.int64)
         self._request_times = np.zeros(REQUEST_RING)
         self._requests = 0
-        self._replied_in_window = np.zeros(N_JOINTS, dtype=bool)
+
         self._ticks = 0
         self._t_request = 0.0
         self._error_frames_seen = 0
@@ -587,8 +592,6 @@ class CanBackend(Backend):
         self._owed[joint] = owed - 1
         self._take_counts(joint, data)
         self._motor_request[joint] = self._requests - owed
-        if self._cycle_open:
-            self._replied_in_window[joint] = True
         if owed == 1 and self._cycle_open:        # the answer to the current request
             self._fresh[joint] = True
             self._n_fresh += 1
@@ -1042,7 +1045,6 @@ class CanBackend(Backend):
     def _position_cycle(self, timeout: float) -> bool:
         """GET P to group 4 and collect the replies; True when all 7 arrived."""
         self._fresh[:] = False
-        self._replied_in_window[:] = False
         self._n_fresh = 0
         self._cycle_open = True
         t_request = time.monotonic()
@@ -1055,16 +1057,6 @@ class CanBackend(Backend):
             if self._get_mode is not None and self._ticks % self.safety_poll_ticks == 0:
                 self._send_message(self._get_mode)
             self._wait(lambda: self._n_fresh == N_JOINTS, t_request + timeout)
-            # One request behind, yet it answered in this window: the request it
-            # seems to owe was lost (a bus error), not late - its reply was this one.
-            # (Were it late, its answer to this request comes too and, owed nothing,
-            # counts as a duplicate.)
-            lost = (self._owed == 1) & self._replied_in_window & ~self._fresh
-            if lost.any():
-                self._owed[lost] = 0
-                self._motor_request[lost] = self._requests - 1
-                self._fresh[lost] = True
-                self._n_fresh += int(lost.sum())
         self._cycle_open = False
         self._ticks += 1
         self.stats.cycles += 1
