@@ -321,6 +321,33 @@ def test_a_burst_of_late_replies_is_sampled_at_its_own_requests(rig):
     assert np.all(err < 0.1), np.round(err, 3)
 
 
+def test_a_request_whose_send_was_preempted_does_not_move_the_velocity(rig):
+    """The host preempted inside send() (the frame already out): the request's time is
+    unknown, so its sample moves q but the velocity is held over it."""
+    r = fault_rig(rig, reply_timeout=0.01)
+    velocity = np.full(N_JOINTS, 0.5)
+    r.arm.place(r.backend.read().q, velocity)
+    original = r.backend._send_message
+    slow = {"tick": None}
+
+    def send(msg):
+        ok = original(msg)
+        if slow["tick"] is not None and msg is r.backend._get_p:
+            slow["tick"] = None
+            time.sleep(0.006)                  # preempted after the frame left
+        return ok
+
+    r.backend._send_message = send
+    errors = []
+    for k in range(30):
+        slow["tick"] = k if k == 15 else None
+        start = time.monotonic()
+        assert tick(r.backend) is Status.OK, r.backend.fault
+        errors.append(np.abs(r.backend._state.dq - velocity).max())
+        time.sleep(max(0.0, 0.02 - (time.monotonic() - start)))
+    assert max(errors[5:]) < 0.05, np.round(errors, 3)
+
+
 def test_idle_with_a_sparser_poll_is_detected_within_k_plus_one_ticks(rig):
     r = fault_rig(rig, safety_poll_ticks=5)
     r.wam.press("idle")

@@ -63,7 +63,10 @@ motors 2 and 3, J5/J6 motors 5 and 6) has answered the same request, newer
 than the joint's last sample; otherwise it keeps its last q and dq. The
 velocity is differenced over the true time between the two requests, so a
 missed reply neither jumps q nor spikes dq, and a burst of late replies after
-a stall is a run of correctly timed samples. (Guessing instead - taking a
+a stall is a run of correctly timed samples. (A request's time is taken when
+its send returns; one whose send took longer than
+:data:`SEND_TIME_TOLERANCE` - the host was preempted in it - has no
+trustworthy time, and the velocity is held over its sample.) (Guessing instead - taking a
 reply in the window as fresh - made one-period-old samples followed by
 two-period jumps: dq dips and overshoots, and torque-rate stops on J2 at
 5200-7300 N m/s, limit 5000.) A puck that did skip a request stays one
@@ -131,6 +134,8 @@ MAX_MISSED_VARIABLE = "WAMCTL_CAN_MAX_MISSED"
 #: Position requests whose times are kept, so a late reply is a sample at the
 #: instant its own request went out (a puck further behind is silent anyway).
 REQUEST_RING = 16
+#: A GET P whose send() took longer than this [s] has no trustworthy sample time.
+SEND_TIME_TOLERANCE = 2.5e-4
 #: Tries of a property GET before a puck counts as not answering (start-up,
 #: activation; never the cyclic GET P).
 QUERY_ATTEMPTS = 3
@@ -1047,10 +1052,14 @@ class CanBackend(Backend):
         self._fresh[:] = False
         self._n_fresh = 0
         self._cycle_open = True
-        t_request = time.monotonic()
+        t_before = time.monotonic()
         sent = self._get_p is not None and self._send_message(self._get_p)
+        t_request = time.monotonic()   # the frame is on its way when send() returns
         if sent:
-            self._request_times[self._requests % REQUEST_RING] = t_request
+            # a send that took long (the host was preempted in it) leaves the instant
+            # the pucks sampled unknown: such a sample moves q, not the velocity
+            self._request_times[self._requests % REQUEST_RING] = (
+                t_request if t_request - t_before <= SEND_TIME_TOLERANCE else math.nan)
             self._requests += 1
             # a puck further behind than the ring is not answering these requests
             np.minimum(self._owed + 1, REQUEST_RING - 1, out=self._owed)
@@ -1126,7 +1135,7 @@ class CanBackend(Backend):
         fresh = (newest == oldest) & (newest > self._joint_request) & (newest >= 0) \
             & (newest > self._requests - REQUEST_RING)
         sample_t = self._request_times[np.maximum(newest, 0) % REQUEST_RING]
-        dt = sample_t - self._t_sample
+        dt = sample_t - self._t_sample     # NaN next to a sample of unknown time: no update
         update = fresh & self._velocity_primed & (dt > 0.0)
         if update.any():
             raw = (q[update] - self._q_sample[update]) / dt[update]
