@@ -312,8 +312,10 @@ def test_emulate_command_serves_a_backend_and_applies_timed_faults():
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers()
     emulate_cli.register(sub)
+    # torque pacing: a clock-paced emulator thread would go on simulating (and holding
+    # the GIL) for its 4 s after this test is done, into the next one
     args = parser.parse_args(["emulate", "-i", "virtual", "-c", channel, "--activate",
-                              "--seconds", "4", "--fault", "silent:4@1.5"])
+                              "--seconds", "4", "--fault", "silent:4@1.5", "--pacing", "torque"])
     result: list[int] = []
     thread = threading.Thread(target=lambda: result.append(args.func(args)), daemon=True)
     thread.start()

@@ -452,6 +452,9 @@ class CanBackend(Backend):
         self._motor_request = np.full(N_JOINTS, -1, dtype=np.int64)
         self._joint_request = np.full(N_JOINTS, -1, dtype=np.int64)
         self._request_times = np.zeros(REQUEST_RING)
+        self._request_grid = np.zeros((N_JOINTS, N_JOINTS), dtype=np.int64)
+        self._newest_request = np.zeros(N_JOINTS, dtype=np.int64)
+        self._oldest_request = np.zeros(N_JOINTS, dtype=np.int64)
         self._requests = 0
 
         self._ticks = 0
@@ -970,6 +973,7 @@ class CanBackend(Backend):
             self._set(node, "P", int(value))
         self._set(safety, "ZERO", ZEROED)
         self._have_counts[:] = False   # the counters jumped: do not unwrap across the jump
+        self._motor_request[:] = -1    # ... nor sample a joint from counts before it
 
     def _resync_replies(self) -> None:
         """Forget what the pucks owe: replies still in flight now count as duplicates."""
@@ -1129,14 +1133,29 @@ class CanBackend(Backend):
         q = self.transmission.m2jp @ theta_m
         # q_j mixes the motors of its differential (J2/J3, J5/J6): a sample only if
         # all of them answered the same request, newer than the joint's last one
-        requests = np.where(self._have_counts, self._motor_request, -1)
-        newest = np.where(self._joint_motors, requests[None, :], np.iinfo(np.int64).max).min(axis=1)
-        oldest = np.where(self._joint_motors, requests[None, :], -1).max(axis=1)
+        # (preallocated: this runs every tick)
+        grid, newest, oldest = self._request_grid, self._newest_request, self._oldest_request
+        requests = self._motor_request            # -1: no counts since the last jump
+        grid.fill(np.iinfo(np.int64).max)
+        np.copyto(grid, requests, where=self._joint_motors)
+        grid.min(axis=1, out=newest)
+        grid.fill(-1)
+        np.copyto(grid, requests, where=self._joint_motors)
+        grid.max(axis=1, out=oldest)
         fresh = (newest == oldest) & (newest > self._joint_request) & (newest >= 0) \
             & (newest > self._requests - REQUEST_RING)
         sample_t = self._request_times[np.maximum(newest, 0) % REQUEST_RING]
         dt = sample_t - self._t_sample     # NaN next to a sample of unknown time: no update
         update = fresh & self._velocity_primed & (dt > 0.0)
+        if update.all():                   # the usual tick: no indexing
+            gain = 1.0 - np.exp(-self.velocity_cutoff * dt)
+            state.dq += gain * ((q - self._q_sample) / dt - state.dq)
+            self._q_sample[:] = q
+            self._t_sample[:] = sample_t
+            self._joint_request[:] = newest
+            state.q[:] = q
+            state.t = t
+            return
         if update.any():
             raw = (q[update] - self._q_sample[update]) / dt[update]
             gain = 1.0 - np.exp(-self.velocity_cutoff * dt[update])
