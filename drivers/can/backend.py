@@ -63,15 +63,15 @@ motors 2 and 3, J5/J6 motors 5 and 6) has answered the same request, newer
 than the joint's last sample; otherwise it keeps its last q and dq. The
 velocity is differenced over the true time between the two requests, so a
 missed reply neither jumps q nor spikes dq, and a burst of late replies after
-a stall is a run of correctly timed samples. (A request's time is taken when
-its send returns; one whose send took longer than
-:data:`SEND_TIME_TOLERANCE` - the host was preempted in it - has no
-trustworthy time, and the velocity is held over its sample.) (Guessing instead - taking a
+a stall is a run of correctly timed samples. (Guessing instead - taking a
 reply in the window as fresh - made one-period-old samples followed by
 two-period jumps: dq dips and overshoots, and torque-rate stops on J2 at
 5200-7300 N m/s, limit 5000.) A puck that did skip a request stays one
 behind: its replies all count as late, and it faults as silent after
 ``max_missed`` ticks, on the safe side; activation forgets what is owed.
+A request's time is taken when its send returns; one whose send took longer
+than :data:`SEND_TIME_TOLERANCE` (the host was preempted in it) has no
+trustworthy time, and the velocity is held over its sample.
 
 Faults (never raised from ``read``/``write``: :attr:`fault` is set, torques are
 zeroed, the pucks are put to IDLE and the safety puck demoted to Shift-idle at
@@ -444,8 +444,6 @@ class CanBackend(Backend):
         self._have_counts = np.zeros(N_JOINTS, dtype=bool)
         self._missed = np.zeros(N_JOINTS, dtype=np.int64)
         self._late_seen = np.zeros(N_JOINTS, dtype=bool)
-        #: missed the last window, its late reply not seen yet / this window's
-        #: reply may be that late one (see "Missing replies" in the module docstring)
         #: requests each puck has not answered yet (pucks answer every request, in order)
         self._owed = np.zeros(N_JOINTS, dtype=np.int64)
         #: request number each motor's latest counts answer, and the request times
@@ -456,7 +454,6 @@ class CanBackend(Backend):
         self._newest_request = np.zeros(N_JOINTS, dtype=np.int64)
         self._oldest_request = np.zeros(N_JOINTS, dtype=np.int64)
         self._requests = 0
-
         self._ticks = 0
         self._t_request = 0.0
         self._error_frames_seen = 0
@@ -709,10 +706,10 @@ class CanBackend(Backend):
         The loop calls this on every fault; the next :meth:`activate` then
         waits for the operator's Shift+Activate.
         """
-        if self._lifecycle is Lifecycle.ACTIVE:
-            self._stop_torques()
+        was_active = self._lifecycle is Lifecycle.ACTIVE
+        self.deactivate()              # zero torques, pucks IDLE
+        if was_active:
             self._demote_safety()
-        self.deactivate()
 
     def _send_quietly(self, can_id: int, data: bytes) -> None:
         try:
@@ -1147,15 +1144,6 @@ class CanBackend(Backend):
         sample_t = self._request_times[np.maximum(newest, 0) % REQUEST_RING]
         dt = sample_t - self._t_sample     # NaN next to a sample of unknown time: no update
         update = fresh & self._velocity_primed & (dt > 0.0)
-        if update.all():                   # the usual tick: no indexing
-            gain = 1.0 - np.exp(-self.velocity_cutoff * dt)
-            state.dq += gain * ((q - self._q_sample) / dt - state.dq)
-            self._q_sample[:] = q
-            self._t_sample[:] = sample_t
-            self._joint_request[:] = newest
-            state.q[:] = q
-            state.t = t
-            return
         if update.any():
             raw = (q[update] - self._q_sample[update]) / dt[update]
             gain = 1.0 - np.exp(-self.velocity_cutoff * dt[update])

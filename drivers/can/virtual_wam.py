@@ -294,10 +294,14 @@ class MujocoArm:
 
     def torques_changed(self, tau: np.ndarray, braked: np.ndarray) -> None:
         """New torques from now: the acceleration :meth:`positions_ahead` uses."""
+        self._set_braked(braked)
+        self._ddq = self._sim.forward(np.where(braked, 0.0, tau))
+
+    def _set_braked(self, braked: np.ndarray) -> None:
+        """The idle brake's extra joint damping on the joints ``braked`` says."""
         if not np.array_equal(braked, self._braked):
             self._braked = braked.copy()
             self._sim.model.dof_damping[self._dof] = self._damping + np.where(braked, self._brake, 0.0)
-        self._ddq = self._sim.forward(np.where(braked, 0.0, tau))
 
     def advance(self, tau: np.ndarray, braked: np.ndarray, seconds: float) -> None:
         if not seconds > 0.0:
@@ -308,9 +312,7 @@ class MujocoArm:
         self._ddq = self._sim.data.qacc[self._dof].copy()
 
     def _prepare(self, braked: np.ndarray, seconds: float) -> None:
-        if not np.array_equal(braked, self._braked):
-            self._braked = braked.copy()
-            self._sim.model.dof_damping[self._dof] = self._damping + np.where(braked, self._brake, 0.0)
+        self._set_braked(braked)
         if self.assistant is not None:
             self._assist(seconds)
 
@@ -1020,7 +1022,7 @@ class VirtualWam:
         if self.safety.mode is p.SafetyMode.ACTIVE and tl2 > 0 and any(
                 abs(puck.torque) > tl2 for puck in self.pucks.values() if puck.mode is p.MotorMode.TORQUE):
             self.press(PendantButton.IDLE)      # the safety puck's torque fault
-        self._last_torque_time = time.time() if self.pacing == "torque" else self._t_sim
+        self._last_torque_time = self._t_sim    # clock pacing's watchdog (simulated wall time)
         self._torque_groups_seen.add(group)
         if self.pacing == "torque" and len(self._torque_groups_seen) == 2:
             self._torque_groups_seen.clear()

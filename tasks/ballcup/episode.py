@@ -220,7 +220,7 @@ class BallCupEpisode:
             waited += chunk
             depth = self._ball_depth(state["q"], state["last"])
             hanging = depth >= 0.5 * self.config.string_length
-            if not hanging and not told:
+            if not hanging and not told and math.isfinite(depth):
                 self.notify(f"the ball is not hanging below the cup (it is {100 * -depth:+.1f} cm above "
                             f"the cup's bottom): take it out of the cup and let it hang")
                 told = True
@@ -258,8 +258,7 @@ class BallCupEpisode:
         Raises
         ------
         SafetyFault
-            The start (move, hold) failed on a limit, or on transient faults in
-            every attempt.
+            The start (move, hold) was stopped in every attempt.
         BackendError
             Transient faults stopped the movement in every attempt; the
             operator did not re-activate; no ball position.
