@@ -55,13 +55,31 @@ LINK_INERTIA = np.array([
     [0.00003911, 0.00003877, 0.00007614, 0.00000019, 0.0, 0.0],
 ])
 
-#: Reflected rotor inertia (MuJoCo ``armature``) [kg m^2]. Not published by
-#: Barrett; estimated as N^2 * J_rotor with the WAM's gear ratios
-#: N = (42, 28.25, 28.25, 18, 9.7, 9.7, 14.93). It matters for simulation
-#: stability (the bare wrist inertia about J7 is only 7.6e-5 kg m^2).
+#: Cable-drive transmission ratios N_i (motor turns per joint turn), WAM user's
+#: manual (Barrett document D1001, Table 8 "Arm Transmission Ratios"); J2/J3 and
+#: J5/J6 are cable differentials with the extra ratios n3 = 1.68 and n6 = 1.
+TRANSMISSION_RATIO = np.array([42.0, 28.25, 28.25, 18.0, 9.48, 9.48, 14.93])
+
+#: Reflected rotor inertia (MuJoCo ``armature``) [kg m^2]: N_i^2 J_rotor. Barrett
+#: publishes neither the rotor inertias nor an identified armature, and no public
+#: identification of the WAM that reports one was found; these are N_i^2 times a
+#: rotor inertia of ~6e-5 (J1), ~1.4e-4 (J2-J4, the larger shoulder motors),
+#: ~1.8e-5 (J5, J6) and ~1.8e-6 kg m^2 (J7). They matter for simulation stability
+#: (the bare wrist inertia about J7 is only 7.6e-5 kg m^2) and are in the model
+#: Pinocchio reads, so the controller's mass matrix includes them.
 ARMATURE = np.array([0.11, 0.11, 0.11, 0.034, 0.0016, 0.0016, 0.0004])
-#: Viscous joint friction [N m s/rad] (plausible values, not calibrated).
-DAMPING = np.array([1.0, 1.0, 0.5, 0.5, 0.05, 0.05, 0.01])
+
+#: Viscous joint friction b_i [N m s/rad] (MuJoCo ``damping``): tau_f = -b_i dq_i.
+#: The nominal joint damping of the public MuJoCo model of the IAS lab's WAM that
+#: Muratore et al. use for sim-to-real ball-in-a-cup (SimuRLacra,
+#: ``WAMSim.get_nominal_domain_param``: ``joint_i_damping = 0.05``; BayRn, RA-L 2021,
+#: and NPDR, CoRL 2021, randomise and infer it around this value on the real arm).
+DAMPING = np.array([0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05])
+#: Coulomb (dry) joint friction [N m] (MuJoCo ``frictionloss``: a friction
+#: constraint that also holds the joint at rest below this torque, i.e. stiction).
+#: The nominal ``joint_i_dryfriction = 0.4`` of the same SimuRLacra model; it is 20 %
+#: of J7's 2 N m torque limit, so the light wrist tracks worst.
+FRICTION = np.array([0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4])
 
 #: Mechanical joint stops [rad] (WAM user's manual, Table 6).
 JOINT_LOWER = np.array([-2.6, -2.0, -2.8, -0.9, -4.76, -1.6, -3.0])
