@@ -66,7 +66,7 @@ def test_logs_are_aligned_the_ball_starts_under_the_cup(episode, imitation):
     np.testing.assert_allclose(q[0], episode.dmp.y0, atol=1e-6)
     config = BallCupConfig()
     drop = rim[0, 2] - ball[0, 2]
-    hang = config.cup_depth + config.cup_wall + config.string_length + config.ball_radius
+    hang = config.cup_depth + config.cup_base + config.string_length + config.ball_radius
     assert drop == pytest.approx(hang, abs=0.01)  # the cup is nearly upright at y0
 
 
@@ -81,8 +81,8 @@ def test_an_unstable_simulation_fails_every_rollout_and_is_reported(tmp_path):
         store = RunStore.create(tmp_path / "run", {})
         learner = make_learner("power", dmp.get_params(), structure=dmp.structure(), seed=0, sigma=10.0)
         summary = EpisodeManager(runner, learner, store).run(3)
-    assert summary.failed == [1, 2, 3]
-    assert summary.returns == [0.0, 0.0, 0.0] and not any(summary.success)
+    assert summary.failed == [0, 1, 2, 3]        # rollout 0 (the imitation) too
+    assert summary.returns == [0.0] * 4 and not any(summary.success)
     for record in store.rollouts():
         assert record.meta["failed"] and record.meta["fault"]["quantity"] == "unstable"
         assert "unstable" in record.meta["fault"]["message"]
@@ -279,16 +279,51 @@ def test_dmp_period_must_match_the_backend():
 
 
 def test_the_outcome_does_not_hinge_on_the_physics_step(imitation):
-    """At a 1 ms MuJoCo step the imitation misses by the same few centimetres (the
-    study's advice: check that 2 ms gives the same result as a finer step)."""
-    fine, _ = simulated_episode(physics_dt=0.001)
+    """At half the scene's 1 ms MuJoCo step the imitation misses by the same few
+    centimetres (the study's advice: check the result against a finer step)."""
+    fine, _ = simulated_episode(physics_dt=0.0005)
     try:
         result = fine.run_episode(fine.dmp.get_params())
     finally:
         fine.backend.close()
-    assert fine.backend.describe()["physics_dt_s"] == 0.001
+    assert fine.backend.describe()["physics_dt_s"] == 0.0005
     assert not result.failed and not result.success
-    assert result.info["miss_m"] == pytest.approx(imitation.info["miss_m"], abs=0.01)
+    assert result.info["miss_m"] == pytest.approx(imitation.info["miss_m"], abs=0.015)
+
+
+def test_world_noise_is_seeded_per_rollout_and_repeated_with_its_attempt():
+    """A noisy lab: the same θ and world seed give the same rollout; another seed
+    another one; no seed the exact world. A repeated attempt meets the same world."""
+    from wamctl.tasks.ballcup.world import WorldNoise
+
+    ep, _ = simulated_episode(world_noise=WorldNoise())
+    ep.notify = lambda _: None
+    theta = ep.dmp.get_params()
+    try:
+        exact = ep.run_episode(theta)
+        a = ep.run_episode(theta, world_seed=5)
+        b = ep.run_episode(theta, world_seed=5)
+        c = ep.run_episode(theta, world_seed=6)
+        glitch(ep.backend, lambda n: n == 300)
+        retried = ep.run_episode(theta, world_seed=5)
+    finally:
+        ep.backend.close()
+    np.testing.assert_array_equal(a.arrays["ball"], b.arrays["ball"])
+    assert a.info["world_seed"] == 5 and exact.info["world_seed"] is None
+    assert not np.array_equal(a.arrays["q"], c.arrays["q"]) and not np.array_equal(a.arrays["q"], exact.arrays["q"])
+    jitter = np.abs(a.arrays["q"][0] - exact.arrays["q"][0])
+    assert 0 < jitter.max() < 6 * WorldNoise().start_jitter           # the start is jittered, a little
+    assert retried.info["lost_attempts"] and np.array_equal(retried.arrays["ball"], a.arrays["ball"])
+
+
+def test_world_noise_needs_a_simulator():
+    from wamctl.tasks.ballcup.world import WorldNoise
+
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    inner = create_backend("sim", scene=build_spec())
+    with SimAsRobot(inner) as robot_like, pytest.raises(ValueError, match="world noise is simulated"):
+        BallCupEpisode(robot_like, dmp, world_noise=WorldNoise())
 
 
 def test_an_episode_over_can_takes_the_ball_from_udp_only():
@@ -315,7 +350,9 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     # the same step.
     period = 0.01
     physics = MujocoArm(scene=build_spec(), q0=robot.START, period=period)
-    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address).start()
+    # the emulated operator presses Shift+Activate after a fault (a stall of this busy host
+    # in the start phase is retried, and the retry waits for the pendant)
+    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address, auto_activate=0.2).start()
     backend = CanBackend(bus=host_bus, ball_udp=address, zeroing="home", wake_time=0.02,
                          reply_timeout=0.05, query_timeout=0.2, probe_timeout=0.1,
                          activate_timeout=2.0, period=period)

@@ -61,14 +61,16 @@ def test_string_hangs_straight_down_from_the_cup_at_the_start_pose(model):
 
 
 def test_ball_hangs_still_at_the_start_pose(model, dynamics):
-    """Gravity compensation plus PD at START: the ball barely moves in 1 s."""
+    """Gravity compensation plus PD at START: the ball barely moves in 0.5 s (the arm-only
+    gravity model leaves the 132 g cup to the PD, which sags a few mm, but nothing swings)."""
     data = _at_start(model)
     start_ball = data.body(BALL_BODY).xpos.copy()
     for _ in range(500):
         q, dq = data.qpos[:7].copy(), data.qvel[:7].copy()
         data.ctrl[:] = robot.KP_SL * (robot.START - q) - robot.KD_SL * dq + dynamics.gravity(q)
         mujoco.mj_step(model, data)
-    assert np.linalg.norm(data.body(BALL_BODY).xpos - start_ball) < 5e-3
+    moved = data.body(BALL_BODY).xpos - start_ball
+    assert np.linalg.norm(moved[:2]) < 2e-3 and np.linalg.norm(moved) < 1e-2
 
 
 @settings(max_examples=25, deadline=None)
@@ -146,3 +148,66 @@ def test_spec_is_fresh_each_call():
 def test_bad_config_is_rejected_with_the_field_name(field, value):
     with pytest.raises(ValueError, match=field.split("_")[0]):
         BallCupConfig(**{field: value})
+
+
+def _held_arm_step(model, data, dynamics, n):
+    for _ in range(n):
+        q, dq = data.qpos[:7].copy(), data.qvel[:7].copy()
+        data.ctrl[:] = robot.KP_LIBBARRETT * (robot.START - q) - robot.KD_LIBBARRETT * dq + dynamics.gravity(q)
+        mujoco.mj_step(model, data)
+
+
+def test_the_ball_bounces_off_the_cup_about_half_as_fast(dynamics):
+    """A ball like the string's, dropped free onto the floor of the (held, upright) cup,
+    comes back up at about half its impact speed: the contact is not the default
+    inelastic one, so a ball can bounce off the rim (restitution from the ball's
+    solref; a damping ratio of 1 would give none)."""
+    config = BallCupConfig()
+    outcome = {}
+    for dampratio in (config.ball_dampratio, 1.0):
+        spec = build_spec(config.with_(ball_dampratio=dampratio))
+        floor = _at_start(spec.compile()).site(BOTTOM_SITE).xpos.copy()
+        drop = spec.worldbody.add_body(name="probe", pos=floor + [0, 0, 0.06])
+        drop.add_freejoint()
+        drop.add_geom(type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[config.ball_radius, 0, 0], mass=config.ball_mass,
+                      priority=1, solref=[config.contact_timeconst, dampratio], contype=1, conaffinity=1)
+        model = spec.compile()
+        data = mujoco.MjData(model)
+        data.qpos[:7] = robot.START
+        mujoco.mj_forward(model, data)
+        vz_dof = model.jnt_dofadr[model.body("probe").jntadr[0]] + 2     # the free joint's vertical speed
+        vz = []
+        for _ in range(300):
+            _held_arm_step(model, data, dynamics, 1)
+            vz.append(data.qvel[vz_dof])
+        vz = np.array(vz)
+        hit = int(np.argmax(vz > 0))
+        outcome[dampratio] = -vz[hit:hit + 30].max() / vz[:hit].min()
+    assert 0.35 < outcome[config.ball_dampratio] < 0.65, outcome
+    assert outcome[1.0] < 0.1, outcome
+
+
+def test_the_string_drapes_over_the_cup_and_touches_nothing_else(model, dynamics):
+    """In the violent swing the string meets the cup (wall, rim, base) but never the
+    ball, the arm or itself, and the chain stays stable."""
+    geom = {i: mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) or "" for i in range(model.ngeom)}
+    data = _at_start(model)
+    amplitude, freq = SWINGS["j246_x2_1.2Hz"]
+    omega = 2 * np.pi * freq
+    pairs = set()
+    for k in range(1500):
+        t = k * 0.002
+        q, dq = data.qpos[:7].copy(), data.qvel[:7].copy()
+        tau = (robot.KP_LIBBARRETT * (robot.START + amplitude * np.sin(omega * t) - q)
+               + robot.KD_LIBBARRETT * (amplitude * omega * np.cos(omega * t) - dq) + dynamics.gravity(q))
+        data.ctrl[:] = np.clip(tau, -robot.TORQUE_LIMIT, robot.TORQUE_LIMIT)
+        mujoco.mj_step(model, data, 2)
+        assert not data.warning[BADQACC].number
+        for c in data.contact[:data.ncon]:
+            a, b = sorted((geom[c.geom1], geom[c.geom2]))
+            if a.startswith("G") or b.startswith("G"):
+                pairs.add((a, b))
+    assert pairs, "the string never touched the cup"
+    for a, b in pairs:
+        string, other = (a, b) if a.startswith("G") and a[1:].isdigit() else (b, a)
+        assert other.startswith("cup_"), (a, b)

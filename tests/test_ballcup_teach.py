@@ -1,6 +1,8 @@
 """The simulated teach-in: minimum-jerk strokes and the virtual hand moving the compliant arm."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -10,7 +12,7 @@ from wamctl import robot
 from wamctl.backend import create_backend
 from wamctl.cli.teach import record
 from wamctl.tasks.ballcup.scene import RIM_SITE, build_spec
-from wamctl.tasks.ballcup.teach import BALLCUP_SCRIPT, HandScript, Stroke, VirtualHand, minimum_jerk
+from wamctl.tasks.ballcup.teach import BALLCUP_SCRIPT, CATCH_REACH, HandScript, Stroke, VirtualHand, minimum_jerk
 
 
 @pytest.fixture(autouse=True)
@@ -48,13 +50,18 @@ def test_script_round_trips_and_rejects_bad_strokes():
     assert HandScript.from_dict(BALLCUP_SCRIPT.to_dict()) == BALLCUP_SCRIPT
     with pytest.raises(ValueError, match="duration"):
         Stroke(0.0, (0.1, 0.0, 0.0))
+    with pytest.raises(ValueError, match="catch_reaction"):
+        HandScript(BALLCUP_SCRIPT.strokes, catch_reaction=-0.1)
+
+
+BLIND_SCRIPT = dataclasses.replace(BALLCUP_SCRIPT, catch_reaction=None)
 
 
 def test_virtual_hand_moves_the_gravity_compensated_arm_along_the_script():
     """The rim follows the hand with a human-like lag, and the arm is what moved."""
     with create_backend("sim", scene=build_spec()) as backend:
         backend.reset(robot.START)
-        hand = VirtualHand(backend, BALLCUP_SCRIPT)
+        hand = VirtualHand(backend, BLIND_SCRIPT)
         start = backend.site_position(RIM_SITE)
         rims = []
 
@@ -62,16 +69,45 @@ def test_virtual_hand_moves_the_gravity_compensated_arm_along_the_script():
             hand(k, state)
             rims.append(backend.site_position(RIM_SITE))
 
-        recording = record(backend, BALLCUP_SCRIPT.duration, on_tick=follow)
+        recording = record(backend, BLIND_SCRIPT.duration, on_tick=follow)
     rims = np.array(rims)
     t = (np.arange(len(rims)) + 1) * backend.period
-    target = np.array([start + BALLCUP_SCRIPT.offset(tk)[0] for tk in t])
+    target = np.array([start + BLIND_SCRIPT.offset(tk)[0] for tk in t])
     error = np.linalg.norm(rims - target, axis=1)
     travel = np.linalg.norm(np.diff(target, axis=0), axis=1).sum()
     assert travel > 1.0                      # the script really moves (> 1 m of hand path)
     assert np.median(error) < 0.03 and error.max() < 0.15
     assert np.linalg.norm(rims[-1] - target[-1]) < 0.02     # and ends where the hand ends
     assert np.ptp(recording["q"], axis=0)[[1, 3, 5]].min() > 0.2  # shoulder, elbow, wrist pitch moved
+
+
+def _teach(script):
+    from wamctl.tasks.ballcup.kinematics import CupKinematics
+    from wamctl.tasks.ballcup.reward import ball_in_cup
+    from wamctl.tasks.ballcup.scene import BallCupConfig
+
+    config = BallCupConfig()
+    with create_backend("sim", scene=build_spec(config)) as backend:
+        backend.reset(robot.START)
+        hand = VirtualHand(backend, script)
+        recording = record(backend, script.duration, on_tick=hand)
+    cup = CupKinematics(config).path(recording["q"])
+    caught = ball_in_cup(recording["ball"][-1], cup.bottom[-1], cup.axis[-1], config.cup_depth,
+                         config.cup_inner_radius)
+    return recording, cup, caught, hand
+
+
+def test_the_person_catches_by_watching_the_ball_and_not_without():
+    """The built-in teach-in: the person throws, watches the falling ball (0.15 s late)
+    and brings the cup under it: caught. The same strokes thrown blind miss, and the
+    hand reached for the ball no further than a person would."""
+    seen, cup_seen, caught, hand = _teach(BALLCUP_SCRIPT)
+    blind, cup_blind, caught_blind, _ = _teach(BLIND_SCRIPT)
+    assert caught and not caught_blind
+    assert hand.catch_started is not None and hand.catch_weight == 1.0
+    reach = np.linalg.norm(cup_seen.rim[-1, :2] - cup_blind.rim[-1, :2])
+    assert 0.01 < reach < CATCH_REACH + 0.02
+    assert np.ptp(seen["q"], axis=0)[[0, 2, 4, 6]].max() > 0.01   # not planar: J1/J3/J5/J7 move too
 
 
 def test_the_hand_needs_a_simulator():

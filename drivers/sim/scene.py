@@ -3,13 +3,21 @@
 A *scene* is an MJCF world that contains the WAM (joints ``j1..j7``, motors
 ``j1_motor..j7_motor``, from ``wamctl/model/wam7.xml``) plus whatever a task
 needs: a floor, a stand, a cup on ``link7``, a ball on a string.
+
+Scenes can be named, so a backend can be described by JSON-able data alone
+(another process builds the same world from it): ``scene="stand"``, or a dict
+``{"name": "ballcup", <field>: <value>, ...}`` whose other entries are the
+scene builder's options. Names map to builders imported on first use
+(:data:`SCENES`), as backends are found by name.
 """
 from __future__ import annotations
 
 import copy
+import importlib
 import math
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Union
+from typing import Any, Union
 
 import mujoco
 
@@ -23,7 +31,14 @@ MAX_AUTO_PHYSICS_DT = 1e-3
 #: Relative tolerance for "the physics step divides the control period".
 _DIVIDES_RTOL = 1e-9
 
-SceneLike = Union[None, str, Path, "mujoco.MjSpec", "mujoco.MjModel"]
+#: Named scenes: name -> an MJCF file, or ``"module:function"`` returning a
+#: :class:`mujoco.MjSpec` from keyword options (imported on first use).
+SCENES: dict[str, Path | str] = {
+    "stand": STAND_SCENE,
+    "ballcup": "wamctl.tasks.ballcup.scene:build_named",
+}
+
+SceneLike = Union[None, str, Path, Mapping[str, Any], "mujoco.MjSpec", "mujoco.MjModel"]
 
 
 def load_scene(scene: SceneLike) -> tuple[mujoco.MjModel, str]:
@@ -31,10 +46,12 @@ def load_scene(scene: SceneLike) -> tuple[mujoco.MjModel, str]:
 
     Parameters
     ----------
-    scene : None, str, Path, mujoco.MjSpec or mujoco.MjModel
-        ``None`` is the default stand scene; a path names an MJCF file; a spec
-        is compiled; a compiled model is copied (the backend changes its
-        ``opt.timestep``, which must not leak into the caller's model).
+    scene : None, str, Path, dict, mujoco.MjSpec or mujoco.MjModel
+        ``None`` is the default stand scene; a name in :data:`SCENES` or a dict
+        ``{"name": ..., **options}`` is built by its registered builder; another
+        string or a path names an MJCF file; a spec is compiled; a compiled
+        model is copied (the backend changes its ``opt.timestep``, which must
+        not leak into the caller's model).
 
     Returns
     -------
@@ -44,6 +61,15 @@ def load_scene(scene: SceneLike) -> tuple[mujoco.MjModel, str]:
     """
     if scene is None:
         return mujoco.MjModel.from_xml_path(str(STAND_SCENE)), STAND_SCENE.stem
+    if isinstance(scene, Mapping):
+        options = dict(scene)
+        name = options.pop("name", None)
+        if not isinstance(name, str) or name not in SCENES:
+            raise ValueError(f"sim scene: a scene given as a dict needs a 'name' out of "
+                             f"{', '.join(sorted(SCENES))}; got {name!r}")
+        return _named(name, options)
+    if isinstance(scene, str) and scene in SCENES:
+        return _named(scene, {})
     if isinstance(scene, (str, Path)):
         path = Path(scene)
         if not path.is_file():
@@ -56,6 +82,19 @@ def load_scene(scene: SceneLike) -> tuple[mujoco.MjModel, str]:
         return model, _model_name(model)
     raise TypeError(f"sim scene must be None, an MJCF path, a mujoco.MjSpec or a mujoco.MjModel, "
                     f"got {type(scene).__name__}")
+
+
+def _named(name: str, options: dict[str, Any]) -> tuple[mujoco.MjModel, str]:
+    """Build the registered scene ``name`` with keyword ``options``."""
+    target = SCENES[name]
+    if isinstance(target, Path):
+        if options:
+            raise ValueError(f"sim scene {name!r} is an MJCF file and takes no options, got {sorted(options)}")
+        return mujoco.MjModel.from_xml_path(str(target)), name
+    module_name, _, function = target.partition(":")
+    builder = getattr(importlib.import_module(module_name), function)
+    spec = builder(**options)
+    return spec.compile(), name
 
 
 def _model_name(model: mujoco.MjModel) -> str:

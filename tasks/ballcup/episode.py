@@ -65,6 +65,7 @@ from wamctl.safety import INTERRUPTED, TRANSIENT_FAULTS, SafetyLimits
 from .kinematics import CupKinematics
 from .reward import ALPHA, ball_in_cup, rewards, rim_crossing
 from .scene import BallCupConfig
+from .world import TorqueNoise, WorldNoise, perturb_start
 
 #: Logged trajectories are stored in single precision (µrad resolution is plenty).
 LOG_DTYPE = np.float32
@@ -141,12 +142,16 @@ class BallCupEpisode:
         The loop's safety limits (default from :mod:`wamctl.robot`).
     notify : callable, optional
         Receives a sentence for the operator when an attempt is lost (default: stderr).
+    world_noise : WorldNoise, optional
+        The simulated lab's noise (:mod:`~wamctl.tasks.ballcup.world`), applied to
+        rollouts that get a ``world_seed``; needs a simulator (``reset``).
     """
 
     def __init__(self, backend: Backend, dmp: DMP, config: BallCupConfig | None = None,
                  settings: EpisodeSettings | None = None, dynamics: ArmDynamics | None = None,
                  limits: SafetyLimits | None = None,
-                 notify: Callable[[str], None] | None = None) -> None:
+                 notify: Callable[[str], None] | None = None,
+                 world_noise: WorldNoise | None = None) -> None:
         if dmp.n_dims != robot.N_JOINTS:
             raise ValueError(f"the Ball-in-a-Cup DMP needs {robot.N_JOINTS} dimensions, got {dmp.n_dims}")
         if not math.isclose(dmp.dt, backend.period, rel_tol=1e-9):
@@ -161,14 +166,22 @@ class BallCupEpisode:
         self.loop = ControlLoop(backend, self.dynamics, limits)
         self.hold_ticks = int(round(self.settings.hold / backend.period))
         self.n_ticks = dmp.n_steps + self.hold_ticks
-        self._gains = {k: np.asarray(v, dtype=float) for k, v in
-                       (("kp", self.settings.kp), ("kd", self.settings.kd)) if v is not None}
+        self._gains: dict[str, Any] = {k: np.asarray(v, dtype=float) for k, v in
+                                       (("kp", self.settings.kp), ("kd", self.settings.kd)) if v is not None}
         self._ball = np.full((self.n_ticks + 1, 3), np.nan)
         self.notify = notify or _stderr
+        if world_noise is not None and not callable(getattr(backend, "reset", None)):
+            raise ValueError(f"world noise is simulated; backend {backend.name!r} is a real world "
+                             f"(it has no reset)")
+        self.world_noise = world_noise
 
     # -- start ------------------------------------------------------------------------------
-    def go_to_start(self) -> dict[str, Any]:
-        """Bring the arm to ``dmp.y0`` with the ball hanging still; returns what was done."""
+    def go_to_start(self, rng: np.random.Generator | None = None) -> dict[str, Any]:
+        """Bring the arm to ``dmp.y0`` with the ball hanging still; returns what was done.
+
+        With world noise and a generator ``rng`` (a simulator only), the start is
+        jittered and the ball sways (:func:`~wamctl.tasks.ballcup.world.perturb_start`).
+        """
         backend = self.backend
         backend.open()
         reset = getattr(backend, "reset", None)
@@ -177,7 +190,10 @@ class BallCupEpisode:
             # reset, and a new loop is made, so nothing of the previous rollout (the
             # last command the torque-rate check compares with) carries over.
             backend.deactivate()
-            reset(self.dmp.y0)
+            if rng is not None and self.world_noise is not None:
+                perturb_start(backend, self.dmp.y0, self.world_noise, rng)
+            else:
+                reset(self.dmp.y0)
             self.loop = ControlLoop(backend, self.dynamics, self.limits)
             return {"start": "reset"}
         from wamctl.moves import move_to
@@ -246,14 +262,16 @@ class BallCupEpisode:
 
     # -- one rollout -------------------------------------------------------------------------
     def run_episode(self, params: np.ndarray, *, noise: np.ndarray | None = None,
-                    eps_t: np.ndarray | None = None,
+                    eps_t: np.ndarray | None = None, world_seed: int | None = None,
                     observer: Callable[[int, JointState], None] | None = None) -> EpisodeResult:
         """Execute DMP weights ``params``, shape (7 · n_basis,), once; see the module docstring.
 
         ``noise`` (T, 7) and ``eps_t`` (T, n_params) are per-step exploration of
-        learners that use it (see :meth:`wamctl.dmp.DMP.rollout`). ``observer`` is
-        called after every tick of the movement and the hold (e.g. to render frames;
-        a lost attempt's ticks included).
+        learners that use it (see :meth:`wamctl.dmp.DMP.rollout`). ``world_seed``
+        seeds the world noise (if the runner has any; None: an exact world). An
+        attempt that is repeated repeats its world too. ``observer`` is called after
+        every tick of the movement and the hold (e.g. to render frames; a lost
+        attempt's ticks included).
 
         Raises
         ------
@@ -267,9 +285,11 @@ class BallCupEpisode:
         """
         settings = self.settings
         lost: list[dict[str, Any]] = []
+        noisy = world_seed is not None and self.world_noise is not None
         for attempt in range(1, settings.attempts + 1):
+            rng = np.random.default_rng(world_seed) if noisy else None
             try:
-                start_info = self.go_to_start()
+                start_info = self.go_to_start(rng)
             except SafetyFault as err:
                 # the start (move, hold) runs no parameters: whatever stopped it says
                 # nothing about θ (a limit tripped there, e.g. by a glitch, is retried too)
@@ -277,7 +297,7 @@ class BallCupEpisode:
                     raise
                 self._lose(lost, "start", err.fault, attempt)
                 continue
-            result, log = self._movement(params, noise, eps_t, observer)
+            result, log = self._movement(params, noise, eps_t, observer, rng)
             fault = result.fault
             if fault is None or fault.quantity not in TRANSIENT_FAULTS:
                 break
@@ -293,11 +313,12 @@ class BallCupEpisode:
         q = log.q[:n]
         ball_path = self._ball[:n].copy()
         cup = self.cup.path(q)
-        info: dict[str, Any] = {"ticks": n, "stats": result.stats.as_dict(), **start_info}
+        info: dict[str, Any] = {"ticks": n, "stats": result.stats.as_dict(), **start_info,
+                                "world_seed": world_seed if noisy else None}
         if lost:
             info["lost_attempts"] = lost
         failed = result.fault is not None
-        if failed:
+        if result.fault is not None:
             info["fault"] = result.fault.as_dict()
             info["fault_record"] = result.record.to_dict()
             per_tick = np.zeros(self.n_ticks)
@@ -322,14 +343,17 @@ class BallCupEpisode:
                              arrays=arrays, info=info, failed=failed)
 
     def _movement(self, params: np.ndarray, noise: np.ndarray | None, eps_t: np.ndarray | None,
-                  observer: Callable[[int, JointState], None] | None) -> tuple[LoopResult, EpisodeLog]:
+                  observer: Callable[[int, JointState], None] | None,
+                  rng: np.random.Generator | None = None) -> tuple[LoopResult, EpisodeLog]:
         """The DMP through the loop, then the goal held; the ball logged every tick."""
         backend = self.backend
         if backend.ball_position() is None:
             raise BackendError(f"backend {backend.name!r} reports no ball position; Ball-in-a-Cup "
                                f"needs one (sim: a scene with a body 'ball'; can: --ball-udp)")
-        reference = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
-        controller = JointTracking(self.dynamics, reference, **self._gains)
+        reference: Any = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
+        controller: Any = JointTracking(self.dynamics, reference, **self._gains)
+        if rng is not None and self.world_noise is not None:
+            controller = TorqueNoise(controller, self.world_noise.torque, rng)
         log = EpisodeLog.allocate(self.n_ticks)
         ball = self._ball
         ball[:] = np.nan
@@ -352,6 +376,10 @@ class BallCupEpisode:
         self.notify(f"attempt {attempt}/{self.settings.attempts} of this rollout lost in the {phase} "
                     f"({fault.message}); running the same parameters again")
 
+    def positive_rewards(self, rewards: np.ndarray) -> np.ndarray:
+        """The identity: Kober's reward is already in [0, 1] (an improper probability)."""
+        return np.asarray(rewards, dtype=float)
+
     def learner_rewards(self, per_tick: np.ndarray) -> np.ndarray:
         """(K,) episode rewards → (T,) policy-step rewards, the hold booked on step T − 1."""
         T = self.dmp.n_steps
@@ -363,8 +391,8 @@ class BallCupEpisode:
 
 
 
-def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | None = None
-                      ) -> tuple[BallCupEpisode, Any]:
+def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | None = None,
+                      world_noise: WorldNoise | None = None) -> tuple[BallCupEpisode, Any]:
     """A lockstep simulator of the demonstration's scene and its episode runner.
 
     Parameters
@@ -375,6 +403,7 @@ def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | N
         [s], see :class:`EpisodeSettings`.
     physics_dt : float, optional
         MuJoCo step [s] (default the scene's).
+    world_noise : WorldNoise, optional
 
     Returns
     -------
@@ -388,7 +417,7 @@ def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | N
     from wamctl.store import Demonstration
 
     from . import DEFAULT_DEMO
-    from .scene import build_spec
+    from .scene import scene_options
 
     if not isinstance(demo, Demonstration):
         demo = Demonstration.load(Path(demo) if demo is not None else DEFAULT_DEMO)
@@ -397,7 +426,9 @@ def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | N
     if physics_dt is not None:
         scene["physics_dt"] = physics_dt
     config = BallCupConfig.from_dict(scene) if scene else BallCupConfig()
-    backend = create_backend("sim", period=dmp.dt, realtime=False, scene=build_spec(config))
+    backend = create_backend("sim", period=dmp.dt, realtime=False, scene=scene_options(config))
     backend.open()
-    return BallCupEpisode(backend, dmp, config, EpisodeSettings(hold=hold)), demo
+    return BallCupEpisode(backend, dmp, config, EpisodeSettings(hold=hold), world_noise=world_noise), demo
+
+
 __all__ = ["BallCupEpisode", "EpisodeSettings", "simulated_episode"]

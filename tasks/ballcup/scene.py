@@ -1,74 +1,94 @@
 """The Ball-in-a-Cup world: the WAM with a cup on its tool plate and a ball on a string.
 
 The scene is built as a :class:`mujoco.MjSpec` from the one arm model
-(:data:`wamctl.model.WAM7_XML`), so the simulated arm is the controller's arm.
-Everything task-specific is added here, in code, from :class:`BallCupConfig`:
+(:data:`wamctl.model.WAM7_XML`, with the WAM's joint friction), so the simulated
+arm is the controller's arm. Everything task-specific is added here, in code,
+from :class:`BallCupConfig`:
 
 * the floor and the 0.8 m pedestal of the simulator's default scene;
 * a **cup** fixed to ``link7`` beside the tool plate, its axis vertical when
   the arm is in the start pose :data:`wamctl.robot.START` (so the string hangs
-  straight down through its rest configuration and the ball starts still);
+  straight down through its rest configuration and the ball starts still): a
+  wall of 16 boxes, a rounded rim lip of 16 capsules, a base, a mount;
+  translucent, so a caught ball can be seen;
 * a **string** of ``n_segments`` capsules, 0.40 m long (Kober & Peters 2008,
   §3.4): the first segment ``B0`` is welded under the cup base, each further
   segment hangs from the previous one by a pair of hinges (a universal
-  joint) with damping 1e-3 N m s/rad and armature 1e-4 kg m² (ten times the
-  1e-5 of shared/reference/ballcup-models.md §6.3, which was not enough for
-  this 40 cm string at a 2 ms step; see below);
+  joint) with damping 1e-3 N m s/rad and armature 1e-4 kg m² (see below). It
+  collides with the cup, so it can drape over the rim;
 * the **ball**, a body named ``ball`` welded to the last segment *beyond* its
   end (centre one ball radius past the string's end, so it never overlaps the
-  string);
+  string), colliding with the cup, the arm, the stand and the floor;
 * sites ``cup_rim`` (rim centre: on the cup axis, in the rim plane) and
   ``cup_bottom`` (centre of the inner floor).
 
 Sizes (all SI: m, kg)
 ---------------------
-``cup_inner_radius = 0.042``, ``cup_depth = 0.09``
-    A children's ball-in-a-cup toy cup: Kober's toy is not measured in the
-    paper; this is a drinking-cup size that a 4 cm ball enters with 2.2 cm of
-    radial play. The public WAM simulations use a smaller cup (inner radius
-    ≈ 3.35 cm, depth 8.3 cm), which accepts the ball only within 1.35 cm of
-    the axis.
-``ball_radius = 0.02``, ``ball_mass = 0.020``
-    A 4 cm wooden ball: (4/3)π(0.02 m)³ × 600 kg/m³ ≈ 20 g (public sims:
-    15–24 g).
+Kober & Peters do not measure their toy ("a small wooden ball hanging down
+from the cup on a 40 cm string"), so cup and ball are those of the public
+MuJoCo model of the WAM Ball-in-a-Cup lab setup (the IAS lab's: SimuRLacra's
+``wam_7dof_bic.xml`` / ``WAMBallInCupSim``, the same cup meshes as fancy_gym's
+``biac_base.xml``):
+
+``cup_inner_radius = 0.0335``, ``cup_wall = 0.0045``, ``cup_base = 0.009``, ``cup_depth = 0.074``
+    Inner wall radius 3.3–3.4 cm and outer radius 3.8 cm of the cup meshes
+    (SimuRLacra's base cylinder has radius 0.038 and half-height 0.0045);
+    the mesh wall is 8.3 cm tall along the axis, of which the 9 mm base, so
+    7.4 cm inside. A 4 cm ball passes the opening only within 1.35 cm of the
+    axis (:attr:`BallCupConfig.radial_play`).
+``ball_radius = 0.02``, ``ball_mass = 0.024``
+    SimuRLacra's ball: radius 0.02, nominal mass 24 g.
+``cup_mass = 0.132``
+    The ``cup`` body (cup and mount) of the same model.
 ``string_length = 0.40``, string mass 2 g, 15 segments
     Kober & Peters' 40 cm string, from the knot under the cup to the ball's
-    surface; a cotton string of that length weighs 0.5–2 g, and the heavier end
-    keeps the segments' inertia away from MuJoCo's stability margin.
+    surface (the public models use 0.31–0.41 m); a cotton string of that
+    length weighs 0.5–2 g, and the heavier end keeps the segments' inertia away
+    from MuJoCo's stability margin.
+
+Contacts
+--------
+The ball's contacts use its own parameters (geom ``priority``): ``solref =
+(contact_timeconst, ball_dampratio) = (5 ms, 0.22)``, a soft, under-damped
+contact whose restitution in this scene is about 0.5 (``tests`` drop a ball on
+the cup floor and measure 0.35–0.65; damping ratio 1 gives none), so a ball
+that meets the rim lip bounces off it, inwards or outwards. The string meets
+only the cup (default contact parameters): it drapes over the rim and wraps
+the base, and never collides with itself, the ball or the arm.
 
 Speed and stability
 -------------------
-The chain's mass matrix is dense, so the cost per physics step grows roughly
-with the cube of the string's degrees of freedom. Measured here (mujoco 4.0.1,
-one core, ``mj_step`` only, per 2 ms control tick): 10 segments 23 µs, **15
-segments 34 µs (≈58× real time)**, 20 segments 51 µs at a 2 ms physics step;
-twice that at 1 ms. Stability was tested with violent swings (libbarrett's
+A contact time constant of 5 ms needs a physics step of at most 2.5 ms, and
+at 2 ms the bouncing ball gains energy (restitution > 1 measured): the physics
+step is **1 ms, two substeps per 2 ms control period**. Measured here
+(mujoco 4.0.1, one core shared with other work, 15 segments, the joint 2/4/6
+swing below): ~106 µs per 2 ms control tick with string contacts, 90 µs
+without (≈19× and 22× real time); a whole rollout (controller, safety,
+logging) runs ≈10-14× real time (``wamctl bench ballcup`` prints
+``realtime_factor``). Stability was tested with violent swings (libbarrett's
 stiff PD tracking ``START + A sin(2π f t)``, torques clipped): the study's
-joint 2/4/6 swing at 1, 1.5 and 2× amplitude at 1.2 Hz, and all seven joints
-at 90 % of their velocity limits at 0.8–2 Hz:
+joint 2/4/6 swing at 2× amplitude at 1.2 Hz, and all seven joints at 90 % of
+their velocity limits at 1 Hz, with the string draping over the cup:
 
-* damping 1e-3 + armature 1e-5 (the study's choice): unstable at 2 ms for
-  1.5–2× amplitude and for 10/15/20 segments in the all-joint swing; stable
-  at 1 ms up to 2× on joints 2/4/6 but not for the all-joint swing at 2 Hz;
+* string damping 1e-3 + armature 1e-5 (the study's choice): unstable at 2 ms
+  for 1.5–2× amplitude (measured before contacts were added);
 * damping 1e-2: stable, but it damps the ball's pendulum swing (time constant
   ≈ 0.7 s), which a real string does not;
-* **damping 1e-3 + armature 1e-4** (the default): stable in every case at
-  2 ms and 1 ms for 10/15/20 segments, and the pendulum mode is almost
-  undamped. The armature adds 1e-4 kg m² to each hinge: 3 % of the ball's
-  inertia about the knot, so the swing is hardly changed; it slows the whip
-  of the last segments a little.
+* **damping 1e-3 + armature 1e-4** (the default): stable at 1 ms with the
+  string contacts (at 2 ms the 2× swing went unstable after 0.7 s once the
+  string touched the cup). The armature adds 1e-4 kg m² to each hinge: 3 % of
+  the ball's inertia about the knot, so the swing is hardly changed.
 
-Hence the defaults: 15 segments (28 string DoF), physics step 2 ms (one step
-per 500 Hz control period). ``tests/test_ballcup_scene.py`` keeps the two
-violent swings and checks that the warning counter does fire on a variant
-without damping and armature at 10 ms. The string does not collide with
-anything (it would pass through the cup wall rather than drape over it); the
-ball collides with the cup, the arm, the stand and the floor.
+``tests/test_ballcup_scene.py`` keeps the two violent swings and checks that
+the warning counter does fire on a variant without damping and armature at
+10 ms; the simulator detects an instability in every rollout
+(:mod:`wamctl.drivers.sim.stability`) and the rollout then fails with zero
+reward.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 import mujoco
@@ -89,14 +109,18 @@ BOTTOM_SITE = "cup_bottom"
 WRIST_BODY = "link7"
 TOOL_SITE = "tool"
 
-#: Collision bits: the arm (from wam7.xml) has contype 0 / conaffinity 1; the
-#: ball has contype 1 so it touches the arm, cup, stand and floor.
-_COLLIDE_PASSIVE = (0, 1)   # (contype, conaffinity) of the cup: hit by the ball only
+#: Collision bits (contype, conaffinity). Bit 1: the ball's world (ball, floor,
+#: stand; the arm of wam7.xml has conaffinity 1). Bit 2: the string, which
+#: touches only the cup (the cup's conaffinity has both bits).
+_COLLIDE_CUP = (0, 3)       # hit by the ball and the string
 _COLLIDE_ACTIVE = (1, 1)    # the ball, floor and stand
-_NO_COLLISION = (0, 0)      # the string, visual helpers
+_COLLIDE_STRING = (2, 0)    # the string: the cup only
+_NO_COLLISION = (0, 0)      # visual helpers, a string without contacts
 
-#: Number of boxes approximating the cup's cylindrical wall.
+#: Number of boxes (wall) and capsules (rim lip) approximating the cup's circle.
 CUP_WALL_PIECES = 16
+#: The cup's colour; translucent so that a ball inside it can be seen.
+CUP_RGBA = (0.85, 0.25, 0.2, 0.45)
 
 
 @dataclass(frozen=True)
@@ -112,23 +136,37 @@ class BallCupConfig:
     string_mass : float
         Whole string [kg], split equally over the segments.
     string_radius : float
-        Capsule radius [m] (visual only: the string has no contacts).
+        Capsule radius [m] (the string's contact radius with the cup).
     string_damping : float
         Viscous damping of every string hinge [N m s/rad].
     string_armature : float
         Armature of every string hinge [kg m²]; regularises the tiny segment
         inertia (≈1e-8 kg m²) that otherwise makes the chain diverge.
+    string_contacts : bool
+        The string collides with the cup (wall, rim, base, mount), so it can
+        drape over the rim; it never collides with itself, the ball or the arm.
     ball_radius, ball_mass : float
         [m], [kg].
-    cup_inner_radius, cup_depth, cup_wall, cup_mass : float
-        Inner radius and inner depth (inner floor to rim plane) [m], wall and
-        base thickness [m], cup plus mount mass [kg].
+    cup_inner_radius, cup_depth : float
+        Inner radius of the wall and depth from the inner floor to the top of
+        the rim [m].
+    cup_wall, cup_base : float
+        Wall and base thickness [m]; the rim is a rounded lip of the wall's
+        thickness.
+    cup_mass : float
+        Cup plus mount [kg].
     cup_offset : float
         Distance from the tool plate's centre to the cup axis along the tool
         z axis [m] (the cup is held beside the plate by a short mount).
+    contact_timeconst : float
+        ``solref`` time constant of the ball's contacts [s]: how soft they are.
+    ball_dampratio : float
+        ``solref`` damping ratio of the ball's contacts with the cup and the
+        arm: below 1 the ball bounces (0.22: restitution ≈ 0.5, see the module
+        docstring).
     physics_dt : float
         MuJoCo timestep [s] written into the model (``<option timestep>``);
-        must divide the control period (default 2 ms = one step per tick).
+        must divide the control period.
     """
 
     string_length: float = 0.40
@@ -137,41 +175,64 @@ class BallCupConfig:
     string_radius: float = 0.0015
     string_damping: float = 1e-3
     string_armature: float = 1e-4
+    string_contacts: bool = True
     ball_radius: float = 0.02
-    ball_mass: float = 0.020
-    cup_inner_radius: float = 0.042
-    cup_depth: float = 0.09
-    cup_wall: float = 0.003
-    cup_mass: float = 0.06
+    ball_mass: float = 0.024
+    cup_inner_radius: float = 0.0335
+    cup_depth: float = 0.074
+    cup_wall: float = 0.0045
+    cup_base: float = 0.009
+    cup_mass: float = 0.132
     cup_offset: float = 0.06
-    physics_dt: float = 0.002
+    contact_timeconst: float = 0.005
+    ball_dampratio: float = 0.22
+    physics_dt: float = 0.001
 
     def __post_init__(self) -> None:
         positive = ("string_length", "string_mass", "string_radius", "ball_radius", "ball_mass",
-                    "cup_inner_radius", "cup_depth", "cup_wall", "cup_mass", "cup_offset",
-                    "physics_dt")
+                    "cup_inner_radius", "cup_depth", "cup_wall", "cup_base", "cup_mass", "cup_offset",
+                    "contact_timeconst", "ball_dampratio", "physics_dt")
         for name in positive:
             value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"BallCupConfig.{name} must be a positive number, got {value!r}")
-        if self.n_segments < 2:
-            raise ValueError(f"BallCupConfig.n_segments must be >= 2, got {self.n_segments!r}")
+        if not isinstance(self.n_segments, int) or self.n_segments < 2:
+            raise ValueError(f"BallCupConfig.n_segments must be an integer >= 2, got {self.n_segments!r}")
         if self.string_damping < 0 or self.string_armature < 0:
             raise ValueError("BallCupConfig string damping and armature must be >= 0")
         if self.ball_radius >= self.cup_inner_radius:
             raise ValueError(f"the ball (radius {self.ball_radius}) does not fit the cup "
                              f"(inner radius {self.cup_inner_radius})")
+        if self.cup_depth <= self.cup_wall:
+            raise ValueError(f"BallCupConfig.cup_depth ({self.cup_depth}) must exceed the rim's "
+                             f"thickness cup_wall ({self.cup_wall})")
 
     @property
     def segment_length(self) -> float:
         """Length of one string segment [m]."""
         return self.string_length / self.n_segments
 
+    @property
+    def radial_play(self) -> float:
+        """How far off the axis the ball's centre can pass through the opening [m]."""
+        return self.cup_inner_radius - self.ball_radius
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> BallCupConfig:
+        """The inverse of :meth:`to_dict`.
+
+        Raises
+        ------
+        ValueError
+            A field this version does not know (named), or a bad value.
+        """
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"unknown scene field(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
         return cls(**values)
 
     def with_(self, **changes: Any) -> BallCupConfig:
@@ -283,39 +344,57 @@ def _add_environment(spec: mujoco.MjSpec) -> None:
     world.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_PLANE, pos=[0, 0, -0.8],
                    size=[3, 3, 0.05], material="grid",
                    contype=_COLLIDE_ACTIVE[0], conaffinity=_COLLIDE_ACTIVE[1])
-    # a side view of the swing plane (x-z), wide enough for the ball flying over the cup
-    world.add_camera(name=VIDEO_CAMERA, pos=[0.45, -2.1, 0.85], xyaxes=[1, 0, 0, 0, 0.1, 1])
+    # A side view of the swing plane (x-z), a little from above: the arm, the string, the
+    # ball flying over the cup and the (translucent) cup's inside are all in the frame.
+    world.add_camera(name=VIDEO_CAMERA, pos=[0.55, -1.75, 1.05], xyaxes=[1, 0, 0, 0, 0.2, 1])
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX, builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT,
+                     rgb1=[0.55, 0.6, 0.68], rgb2=[0.12, 0.13, 0.16], width=256, height=256)
 
 
 def _add_cup(wrist: mujoco.MjsBody, config: BallCupConfig, frame: CupFrame,
              tool_in_wrist: np.ndarray) -> mujoco.MjsBody:
-    """The cup body (origin at the inner floor centre, z along the axis)."""
+    """The cup body (origin at the inner floor centre, z along the axis).
+
+    Wall: :data:`CUP_WALL_PIECES` boxes from the floor up to the rim lip, their
+    inner faces on the inner radius. Rim: a ring of as many capsules of the
+    wall's thickness, centred on the wall's mid-radius, their tops at
+    ``cup_depth``: a rounded lip the ball rolls or bounces off. Base: a disc
+    ``cup_base`` thick under the floor. Mount: a capsule from the tool plate to
+    the outer wall.
+    """
     cup = wrist.add_body(name=CUP_BODY, pos=tool_in_wrist + frame.position,
                          quat=_quat(frame.rotation))
     r_in, wall, depth = config.cup_inner_radius, config.cup_wall, config.cup_depth
-    colour = [0.85, 0.25, 0.2, 1.0]
-    # Masses: base + wall carry the cup mass; the mount is light.
-    wall_mass = 0.6 * config.cup_mass / CUP_WALL_PIECES
-    half_width = (r_in + wall) * math.tan(math.pi / CUP_WALL_PIECES) + 0.5 * wall
-    for k in range(CUP_WALL_PIECES):
-        phi = 2.0 * math.pi * k / CUP_WALL_PIECES
+    r_mid = r_in + 0.5 * wall
+    lip = 0.5 * wall
+    wall_top = depth - lip                       # the walls end at the lip's centre line
+    colour = list(CUP_RGBA)
+    contact = {"contype": _COLLIDE_CUP[0], "conaffinity": _COLLIDE_CUP[1]}
+    pieces = CUP_WALL_PIECES
+    half_width = (r_in + wall) * math.tan(math.pi / pieces) + 0.5 * wall
+    for k in range(pieces):
+        phi = 2.0 * math.pi * k / pieces
         radial = np.array([math.cos(phi), math.sin(phi), 0.0])
         cup.add_geom(name=f"cup_wall{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
-                     pos=(r_in + 0.5 * wall) * radial + [0, 0, 0.5 * depth],
+                     pos=r_mid * radial + [0, 0, 0.5 * wall_top],
                      quat=[math.cos(phi / 2), 0, 0, math.sin(phi / 2)],
-                     size=[0.5 * wall, half_width, 0.5 * depth], mass=wall_mass, rgba=colour,
-                     contype=_COLLIDE_PASSIVE[0], conaffinity=_COLLIDE_PASSIVE[1])
-    cup.add_geom(name="cup_base", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=[0, 0, -0.5 * wall],
-                 size=[r_in + wall, 0.5 * wall, 0], mass=0.3 * config.cup_mass, rgba=colour,
-                 contype=_COLLIDE_PASSIVE[0], conaffinity=_COLLIDE_PASSIVE[1])
+                     size=[0.5 * wall, half_width, 0.5 * wall_top],
+                     mass=0.5 * config.cup_mass / pieces, rgba=colour, **contact)
+        a, b = phi - math.pi / pieces, phi + math.pi / pieces
+        ends = [r_mid * math.cos(a), r_mid * math.sin(a), wall_top,
+                r_mid * math.cos(b), r_mid * math.sin(b), wall_top]
+        cup.add_geom(name=f"cup_rim{k}", type=mujoco.mjtGeom.mjGEOM_CAPSULE, fromto=ends,
+                     size=[lip, 0, 0], mass=0.1 * config.cup_mass / pieces, rgba=colour, **contact)
+    cup.add_geom(name="cup_base", type=mujoco.mjtGeom.mjGEOM_CYLINDER, pos=[0, 0, -0.5 * config.cup_base],
+                 size=[r_in + wall, 0.5 * config.cup_base, 0], mass=0.25 * config.cup_mass,
+                 rgba=colour, **contact)
     # The mount: from the tool plate's centre to the cup's outer wall.
     plate = frame.rotation.T @ (-frame.position)  # plate centre in cup coordinates
     wall_point = plate.copy()
-    wall_point[:2] *= (r_in + wall) / max(np.linalg.norm(plate[:2]), 1e-9)
+    wall_point[:2] *= (r_in + wall) / max(float(np.linalg.norm(plate[:2])), 1e-9)
     cup.add_geom(name="cup_mount", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                  fromto=np.concatenate([plate, wall_point]), size=[0.012, 0, 0],
-                 mass=0.1 * config.cup_mass, rgba=[0.3, 0.3, 0.32, 1],
-                 contype=_COLLIDE_PASSIVE[0], conaffinity=_COLLIDE_PASSIVE[1])
+                 mass=0.15 * config.cup_mass, rgba=[0.3, 0.3, 0.32, 1], **contact)
     cup.add_site(name=BOTTOM_SITE, pos=[0, 0, 0], size=[0.005, 0, 0])
     cup.add_site(name=RIM_SITE, pos=[0, 0, depth], size=[0.005, 0, 0], rgba=[0, 1, 0, 0.5])
     return cup
@@ -325,8 +404,9 @@ def _add_string_and_ball(cup: mujoco.MjsBody, config: BallCupConfig) -> None:
     """B0 welded under the base, B1..B(N-1) on hinge pairs, the ball past the end."""
     seg = config.segment_length
     seg_mass = config.string_mass / config.n_segments
+    contype, conaffinity = _COLLIDE_STRING if config.string_contacts else _NO_COLLISION
     parent = cup
-    pos = [0.0, 0.0, -config.cup_wall]  # the knot: under the cup base, on the axis
+    pos = [0.0, 0.0, -config.cup_base]  # the knot: under the cup base, on the axis
     for i in range(config.n_segments):
         body = parent.add_body(name=f"B{i}", pos=pos)
         if i > 0:  # B0 is the knot, welded to the cup
@@ -336,13 +416,14 @@ def _add_string_and_ball(cup: mujoco.MjsBody, config: BallCupConfig) -> None:
                                armature=config.string_armature, limited=mujoco.mjtLimited.mjLIMITED_FALSE)
         body.add_geom(name=f"G{i}", type=mujoco.mjtGeom.mjGEOM_CAPSULE,
                       fromto=[0, 0, 0, 0, 0, -seg], size=[config.string_radius, 0, 0],
-                      mass=seg_mass, rgba=[0.9, 0.85, 0.7, 1],
-                      contype=_NO_COLLISION[0], conaffinity=_NO_COLLISION[1])
+                      mass=seg_mass, rgba=[0.9, 0.85, 0.7, 1], contype=contype, conaffinity=conaffinity)
         parent, pos = body, [0.0, 0.0, -seg]
     ball = parent.add_body(name=BALL_BODY, pos=[0.0, 0.0, -seg - config.ball_radius])
+    # priority 1: the ball's soft, bouncy contact parameters apply to all its contacts
     ball.add_geom(name="ball_geom", type=mujoco.mjtGeom.mjGEOM_SPHERE,
                   size=[config.ball_radius, 0, 0], mass=config.ball_mass,
-                  rgba=[0.75, 0.55, 0.3, 1], condim=3,
+                  rgba=[0.75, 0.55, 0.3, 1], condim=3, priority=1,
+                  solref=[config.contact_timeconst, config.ball_dampratio],
                   contype=_COLLIDE_ACTIVE[0], conaffinity=_COLLIDE_ACTIVE[1])
 
 
@@ -383,5 +464,21 @@ def build_model(config: BallCupConfig | None = None) -> mujoco.MjModel:
     return build_spec(config).compile()
 
 
-__all__ = ["BALL_BODY", "BOTTOM_SITE", "CUP_BODY", "RIM_SITE", "BallCupConfig", "CupFrame",
+def build_named(**fields: Any) -> mujoco.MjSpec:
+    """The scene of ``create_backend("sim", scene={"name": "ballcup", **fields})``.
+
+    ``fields`` are :class:`BallCupConfig` fields (JSON-able: what a run's
+    ``config.json`` stores), so a backend in another process builds the same
+    world from data alone.
+    """
+    return build_spec(BallCupConfig.from_dict(fields))
+
+
+def scene_options(config: BallCupConfig | None = None) -> dict[str, Any]:
+    """The JSON-able ``scene`` option of the sim backend for ``config``."""
+    return {"name": "ballcup", **(config or BallCupConfig()).to_dict()}
+
+
+__all__ = ["BALL_BODY", "BOTTOM_SITE", "CUP_BODY", "RIM_SITE", "BallCupConfig", "CupFrame", "build_named",
+           "scene_options",
            "build_model", "build_spec", "cup_frame", "tool_rotation_at_start"]

@@ -23,12 +23,15 @@ each a displacement d_i [m] over T_i [s] starting when the previous one ends
 :data:`BALLCUP_SCRIPT` is the demonstration shipped in ``demo.npz``
 (``tools/make_ballcup_demo.py``): a swing back and forth to start the ball
 swinging, then a pull up and back that throws the ball over the cup, and a
-drop of the cup under the falling ball. It was designed by searching the
-stroke parameters in this simulator (CMA-ES over the whole chain teach →
-imitate → track) for a demonstration whose imitation catches the ball
-(:data:`CATCH_SCRIPT`), then shortening its pull by 5 %, so that the shipped
-demonstration's *imitation* brings the ball near the cup but not in, as Kober
-& Peters report for their robot.
+drop of the cup under the falling ball, while the person watches the ball and
+brings the cup under it (:class:`VirtualHand`). It is written in round numbers
+as a person would do it and was not searched or fitted: of the eight
+hand-written variants tried (pull 35 or 38 cm up, no or 2-3 cm of lateral
+drift, with this catching reaction), it is one whose own teach-in catches the
+ball and whose motion is not planar. Imitated, it misses the cup by several
+centimetres, as Kober & Peters report for their robot: the person caught the
+ball by reacting to it, the imitation replays their cup path blind, and the
+ball, sensitive to every millimetre of the arm's motion, flies differently.
 """
 from __future__ import annotations
 
@@ -41,16 +44,16 @@ import numpy as np
 
 from wamctl.backend import JointState
 
-from .scene import CUP_BODY, RIM_SITE
+from .scene import BALL_BODY, CUP_BODY, RIM_SITE
 
 
 def minimum_jerk(s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """m(s), m'(s), m''(s) of the minimum-jerk profile for s clipped to [0, 1]."""
-    s = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
-    m = s**3 * (10.0 - 15.0 * s + 6.0 * s**2)
-    dm = 30.0 * s**2 * (1.0 - s) ** 2
-    ddm = 60.0 * s * (1.0 - s) * (1.0 - 2.0 * s)
-    return m, dm, ddm
+    x = np.clip(np.asarray(s, dtype=float), 0.0, 1.0)
+    m = x**3 * (10.0 - 15.0 * x + 6.0 * x**2)
+    dm = 30.0 * x**2 * (1.0 - x) ** 2
+    ddm = 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x)
+    return np.asarray(m), np.asarray(dm), np.asarray(ddm)
 
 
 @dataclass(frozen=True)
@@ -75,6 +78,11 @@ class Stroke:
             raise ValueError(f"stroke displacement must be 3 finite numbers [m], got {self.displacement!r}")
 
 
+def _vector3(values: Any) -> tuple[float, float, float]:
+    x, y, z = (float(v) for v in values)
+    return x, y, z
+
+
 @dataclass(frozen=True)
 class HandScript:
     """A scripted cup motion: rest, strokes one after another, rest.
@@ -87,11 +95,21 @@ class HandScript:
         imitation can cut the movement at zero velocity).
     hold : float
         Rest after the last stroke [s].
+    catch_reaction : float or None
+        The person watches the ball and, once it falls towards the cup, moves the
+        cup under it (:class:`VirtualHand`), seeing it this late [s]; ``None``:
+        the strokes only, blind.
     """
 
     strokes: tuple[Stroke, ...]
     lead_in: float = 0.3
     hold: float = 1.0
+    catch_reaction: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.catch_reaction is not None and not (math.isfinite(self.catch_reaction)
+                                                    and 0.0 <= self.catch_reaction <= 1.0):
+            raise ValueError(f"catch_reaction must be in [0, 1] s or None, got {self.catch_reaction!r}")
 
     @property
     def duration(self) -> float:
@@ -112,15 +130,16 @@ class HandScript:
         return p, v
 
     def to_dict(self) -> dict[str, Any]:
-        return {"lead_in": self.lead_in, "hold": self.hold,
+        return {"lead_in": self.lead_in, "hold": self.hold, "catch_reaction": self.catch_reaction,
                 "strokes": [{"duration": s.duration, "displacement": list(s.displacement)}
                             for s in self.strokes]}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> HandScript:
-        strokes = tuple(Stroke(float(s["duration"]), tuple(float(v) for v in s["displacement"]))
-                        for s in d["strokes"])
-        return cls(strokes, lead_in=float(d.get("lead_in", 0.3)), hold=float(d.get("hold", 1.0)))
+        strokes = tuple(Stroke(float(s["duration"]), _vector3(s["displacement"])) for s in d["strokes"])
+        reaction = d.get("catch_reaction")
+        return cls(strokes, lead_in=float(d.get("lead_in", 0.3)), hold=float(d.get("hold", 1.0)),
+                   catch_reaction=None if reaction is None else float(reaction))
 
     @classmethod
     def from_vector(cls, x: np.ndarray, lead_in: float = 0.3, hold: float = 1.0) -> HandScript:
@@ -130,29 +149,28 @@ class HandScript:
                    lead_in=lead_in, hold=hold)
 
 
-#: A swing-up-and-catch whose imitation catches the ball (miss 0.3 mm): found by
-#: CMA-ES over the four strokes' (duration, dx, dz), cost = the imitated rollout's
-#: miss distance (teach-in → DMP → tracking), from a hand-made back-forth-pull-drop.
-CATCH_SCRIPT = HandScript((
-    Stroke(0.663, (-0.369, 0.0, -0.044)),   # swing back (the ball lags, starts swinging)
-    Stroke(0.417, (0.244, 0.0, -0.063)),    # and forward
-    Stroke(0.599, (-0.274, 0.0, 0.330)),    # pull up and back: the ball flies over the cup
-    Stroke(0.439, (0.051, 0.0, -0.207)),    # drop the cup under the falling ball
-))
-
-#: The built-in demonstration: :data:`CATCH_SCRIPT` with the pull 5 % shorter
-#: (0.314 m instead of 0.330 m up), as a person's one-off demonstration would
-#: be slightly off. Imitated, it misses the rim centre by ≈ 6 cm (reward ≈ 0.7,
-#: the ball lands beside the cup): the situation Kober & Peters start PoWER from.
-#: The imitated miss as a function of the pull's scale is smooth (0.90: 11 cm,
-#: 0.95: 5.8 cm, 0.97: 1.8 cm and in, 1.00: in, 1.05: 6.2 cm), so a catch exists
-#: near the demonstration.
+#: The built-in demonstration (``demo.npz``, ``tools/make_ballcup_demo.py``): a
+#: person's swing-up and catch, written down as they would describe it, in round
+#: numbers, not fitted to anything: swing the cup back (35 cm, drifting 2 cm to
+#: the left, 5 cm down) and forward (25 cm) to start the ball swinging, pull it
+#: up and back (35 cm up, 25 cm back, 2 cm left) to throw the ball over the
+#: cup, then drop it 20 cm under the falling ball; from the moment the ball
+#: comes down the person watches it, 0.15 s late (a human visuomotor delay),
+#: and moves the cup under it. The lateral drift makes the motion non-planar,
+#: as a person's is. The teach-in catches the ball (the person succeeds); its
+#: imitation by the robot, which replays the joint path open loop, misses.
 BALLCUP_SCRIPT = HandScript((
-    CATCH_SCRIPT.strokes[0],
-    CATCH_SCRIPT.strokes[1],
-    Stroke(0.599, (-0.274, 0.0, 0.95 * 0.330)),
-    CATCH_SCRIPT.strokes[3],
-))
+    Stroke(0.60, (-0.35, 0.02, -0.05)),     # swing back (the ball lags, starts swinging)
+    Stroke(0.40, (0.25, -0.02, -0.05)),     # and forward
+    Stroke(0.60, (-0.25, 0.02, 0.35)),      # pull up and back: the ball flies over the cup
+    Stroke(0.45, (0.05, -0.02, -0.20)),     # drop the cup under the falling ball
+), catch_reaction=0.15)
+
+
+#: Time over which the catching hand turns from the script to the ball [s].
+CATCH_BLEND = 0.1
+#: How far from the scripted path the catching hand reaches for the ball [m].
+CATCH_REACH = 0.10
 
 
 @dataclass
@@ -184,6 +202,17 @@ class VirtualHand:
     compensation. Needs the sim backend (``model``, ``data``, ``apply_wrench``):
     this is the simulated person, not part of the robot.
 
+    Catching (``script.catch_reaction`` not None): a person does not throw the
+    ball blind, they watch it and bring the cup under it. From the moment the
+    ball, seen ``τ = catch_reaction`` late, is above the rim and falling, the
+    hand's horizontal target moves (over :data:`CATCH_BLEND` s) from the script
+    to where the ball is now by the person's linear extrapolation of what they
+    saw, ``p_b(t − τ) + τ v_b(t − τ)``, at most :data:`CATCH_REACH` off the
+    script; the vertical motion stays scripted. Once the ball has come down
+    past the rim, the hand stays where it reached. The
+    cup, pulled by the compliant hand through the arm, lags that target, so the
+    person catches only if the throw was good.
+
     Parameters
     ----------
     backend : wamctl.drivers.sim.MujocoBackend
@@ -204,8 +233,11 @@ class VirtualHand:
         model = backend.model
         self._cup = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, CUP_BODY)
         self._rim = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, RIM_SITE)
+        self._ball = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BALL_BODY)
         if self._cup < 0 or self._rim < 0:
             raise ValueError(f"the scene has no body {CUP_BODY!r} or site {RIM_SITE!r}")
+        if script.catch_reaction is not None and self._ball < 0:
+            raise ValueError(f"a catching hand needs a body {BALL_BODY!r} to watch")
         self._velocity = np.zeros(6)
         self._quat = np.zeros(4)
         self._quat_err = np.zeros(4)
@@ -218,17 +250,65 @@ class VirtualHand:
         self.start = data.site_xpos[self._rim].copy()
         self._hand_quat = np.zeros(4)
         mujoco.mju_mat2Quat(self._hand_quat, data.xmat[self._cup])
+        self._seen: list[tuple[np.ndarray, np.ndarray]] = []   # ball (position, velocity) per call
+        self.catch_weight = 0.0
+        self.catch_started: float | None = None
+        self._catch_xy: np.ndarray | None = None
+        self._catch_v = np.zeros(2)
         self.backend.clear_wrenches()
+
+    def _watch(self, t: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """Record the ball now; return what the person sees of it (``catch_reaction`` ago)."""
+        reaction = self.script.catch_reaction
+        if reaction is None:
+            return None
+        velocity = np.zeros(6)
+        mujoco.mj_objectVelocity(self.backend.model, self.backend.data, mujoco.mjtObj.mjOBJ_BODY,
+                                 self._ball, velocity, 0)
+        self._seen.append((self.backend.data.xpos[self._ball].copy(), velocity[3:].copy()))
+        lag = int(round(reaction / self.backend.period))
+        return self._seen[max(0, len(self._seen) - 1 - lag)]
+
+    def target(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """The hand's position [m] and velocity [m/s] at time ``t`` (script, then catching)."""
+        offset, velocity = self.script.offset(t)
+        position = self.start + offset
+        seen = self._watch(t)
+        if seen is None:
+            return position, velocity
+        ball, ball_velocity = seen
+        rim = self.backend.data.site_xpos[self._rim]
+        if self.catch_started is None and ball[2] > rim[2] and ball_velocity[2] < 0.0 \
+                and t > self.script.lead_in:
+            self.catch_started = t
+        if self.catch_started is not None:
+            if self._catch_xy is None or ball[2] > rim[2]:
+                # follow while the ball is still above the rim; once it has come down
+                # (in the cup or past it) the hand stays where it went
+                reaction = float(self.script.catch_reaction or 0.0)
+                self._catch_xy = ball[:2] + reaction * ball_velocity[:2]
+                self._catch_v = ball_velocity[:2].copy()
+            else:
+                self._catch_v = np.zeros(2)
+            self.catch_weight = min(1.0, (t - self.catch_started) / CATCH_BLEND)
+            w = self.catch_weight
+            reach = self._catch_xy - position[:2]
+            distance = float(np.hypot(*reach))
+            if distance > CATCH_REACH:     # a person reaches this far for the ball, no further
+                reach *= CATCH_REACH / distance
+            position[:2] = position[:2] + w * reach
+            velocity[:2] = (1.0 - w) * velocity[:2] + w * self._catch_v
+        return position, velocity
 
     def wrench(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Force [N], torque [N m] and the application point (the rim) [m] at time ``t``."""
         data, g = self.backend.data, self.gains
-        offset, velocity = self.script.offset(t)
+        target, velocity = self.target(t)
         rim = data.site_xpos[self._rim].copy()
         mujoco.mj_objectVelocity(self.backend.model, data, mujoco.mjtObj.mjOBJ_SITE, self._rim,
                                  self._velocity, 0)
         omega, v_rim = self._velocity[:3], self._velocity[3:]
-        force = g.position * (self.start + offset - rim) + g.position_damping * (velocity - v_rim)
+        force = g.position * (target - rim) + g.position_damping * (velocity - v_rim)
         # orientation error as a rotation vector: log(R_h R_cupᵀ)
         mujoco.mju_mat2Quat(self._quat, data.xmat[self._cup])
         mujoco.mju_negQuat(self._quat, self._quat)
@@ -243,4 +323,5 @@ class VirtualHand:
         self.backend.apply_wrench(CUP_BODY, force, torque, point=point)
 
 
-__all__ = ["BALLCUP_SCRIPT", "CATCH_SCRIPT", "HandGains", "HandScript", "Stroke", "VirtualHand", "minimum_jerk"]
+__all__ = ["BALLCUP_SCRIPT", "CATCH_BLEND", "CATCH_REACH", "HandGains", "HandScript", "Stroke", "VirtualHand",
+           "minimum_jerk"]

@@ -11,8 +11,11 @@ Demonstration and primitive go to one ``.npz`` file
 On ``--backend can`` the arm first moves to the start pose, then you have
 ``--seconds`` to demonstrate. On ``--backend sim`` nobody can hold the arm, so
 a virtual hand (:mod:`wamctl.tasks.ballcup.teach`) pulls the cup of the Ball-in-a-Cup
-scene along a scripted, human-like swing-up-and-catch while the arm is
-compliant, and the recorded joints are the demonstration.
+scene along a scripted, human-like swing-up, and then, watching the falling
+ball a human reaction time late, brings the cup under it, while the arm is
+compliant; the recorded joints are the demonstration. The built-in
+demonstration ``tasks/ballcup/demo.npz`` is exactly what ``wamctl teach
+--backend sim`` writes.
 """
 from __future__ import annotations
 
@@ -133,7 +136,7 @@ def teach_in_simulation(script: Any = None, *, period: float = 0.002, seconds: f
 
     script = script or BALLCUP_SCRIPT
     config = config or BallCupConfig()
-    backend = create_backend("sim", period=period, realtime=False, scene=build_spec(config))
+    backend: Any = create_backend("sim", period=period, realtime=False, scene=build_spec(config))
     with backend:
         backend.reset(robot.START)
         hand = VirtualHand(backend, script)
