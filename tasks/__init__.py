@@ -19,6 +19,17 @@ interfaces, so ``import wamctl.tasks`` is cheap and a task with heavy dependenci
 Each task module exposes ``TASK``, the :class:`EpisodicTask` subclass that
 :func:`load_task` instantiates with the caller's keyword options.
 
+Runners
+-------
+Learning runs (``wamctl learn``, the benchmarks) drive a task through its
+:meth:`EpisodicTask.make_runner`, an :class:`~wamctl.episodes.EpisodeRunner`.
+:func:`make_runner` builds one from JSON-able data alone, so that another
+process (the real-time child of a wall-clock run) can build the same runner
+from the run's configuration::
+
+    backend = create_backend(config["backend"]["name"], **options)   # if the task needs one
+    runner = make_runner(backend, config)                            # config["task"], config["task_options"]
+
 Reward conventions
 ------------------
 ``rollout`` returns the task's *native* per-step rewards r_t, t = 0 … T−1 (the
@@ -37,12 +48,18 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from wamctl.errors import ConfigError
 from wamctl.learners.base import PolicyStructure, Sample
+
+if TYPE_CHECKING:  # pragma: no cover
+    from collections.abc import Callable, Mapping
+
+    from wamctl.backend import Backend
+    from wamctl.episodes import EpisodeResult, EpisodeRunner
 
 #: Task name -> module that defines ``TASK``.
 TASKS: dict[str, str] = {
@@ -67,13 +84,14 @@ class RolloutResult:
     rewards : ndarray, shape (T,)
         Native per-step rewards r_t (the task's units; may be negative).
     info : dict
-        Optional task-specific facts about the rollout (JSON-serialisable
-        scalars), e.g. ``{"success": True}``; :meth:`EpisodicTask.summarize`
-        turns a run's list of them into summary numbers.
+        Optional task-specific facts about the rollout (JSON-serialisable scalars).
+    success : bool or None
+        The task's success criterion (None: the task has none).
     """
 
     rewards: np.ndarray
     info: dict[str, Any] = field(default_factory=dict)
+    success: bool | None = None
 
 
 class EpisodicTask(ABC):
@@ -94,11 +112,20 @@ class EpisodicTask(ABC):
         on log-log axes (Kober & Peters 2008, Fig. 1).
     default_rollouts : int
         Rollout budget of one learning run when the user gives none.
+    needs_backend : bool
+        The task runs on a robot (a :class:`~wamctl.backend.Backend`), not in closed form.
+    default_method : str
+        The learner of ``wamctl learn TASK`` when none is given.
+    eval_every : int
+        How often ``wamctl learn`` evaluates the learner's mean (rollouts).
     """
 
     name: ClassVar[str] = "abstract"
     is_reaching: ClassVar[bool] = False
     default_rollouts: ClassVar[int] = 1000
+    needs_backend: ClassVar[bool] = False
+    default_method: ClassVar[str] = "power"
+    eval_every: ClassVar[int] = 10
 
     @abstractmethod
     def initial_params(self) -> np.ndarray:
@@ -126,12 +153,31 @@ class EpisodicTask(ABC):
         gets less weight) and return an array of the same shape (T,).
         """
 
-    @abstractmethod
-    def noise_free_return(self, theta: np.ndarray) -> float:
-        """The measure the learning curves plot: the return of θ without exploration.
+    def score(self, rewards: np.ndarray) -> float:
+        """The measure the learning curves plot, of one rollout's native rewards (default: the return).
 
         In the task's native units (for ``is_reaching`` tasks the negative cost).
         """
+        return float(np.sum(rewards))
+
+    def noise_free_return(self, theta: np.ndarray) -> float:
+        """:meth:`score` of θ without exploration."""
+        return self.score(self.rollout(Sample(np.asarray(theta, dtype=float))).rewards)
+
+    def options(self) -> dict[str, Any]:
+        """JSON-able keyword options that rebuild this task (``load_task(name, **options)``)."""
+        return {}
+
+    def backend_options(self) -> dict[str, Any]:
+        """``create_backend("sim", **options)`` for a task that needs a backend (JSON-able)."""
+        return {}
+
+    def make_runner(self, backend: Backend | None = None,
+                    notify: Callable[[str], None] | None = None) -> EpisodeRunner:
+        """The :class:`~wamctl.episodes.EpisodeRunner` of this task (default: :class:`TaskRunner`)."""
+        if self.needs_backend:
+            raise NotImplementedError(f"task {self.name!r} needs a backend and must implement make_runner")
+        return TaskRunner(self)
 
     def optimum(self) -> float | None:
         """The best achievable :meth:`noise_free_return`, if known (a reference line)."""
@@ -145,22 +191,15 @@ class EpisodicTask(ABC):
         best = self.optimum()
         return {} if best is None else {"optimum": float(best)}
 
-    def summarize(self, infos: list[dict[str, Any]]) -> dict[str, float | None]:
-        """Summary numbers of one learning run from its rollouts' ``info`` dicts.
-
-        ``infos[k]`` belongs to rollout k (0-based, in execution order). The
-        benchmark reports, per method, each key's values over the runs with their
-        mean and median (``None`` values, e.g. "never succeeded", are skipped).
-        The default has nothing to summarise.
-        """
-        return {}
-
     def default_hyper(self, method: str) -> dict[str, Any]:
         """The tuned hyper-parameters of ``method`` on this task (``tasks/tuning.json``).
 
         Returns an empty dict (the learner's own defaults) when the file or the
-        entry does not exist.
+        entry does not exist. ``blind`` perturbs θ0 with PoWER's σ.
         """
+        if method == "blind":   # the do-nothing baseline explores as the learner it is compared with
+            power = self.default_hyper("power")
+            return {"sigma": power["sigma"]} if "sigma" in power else {}
         entry = _tuning().get(self.name, {}).get(method, {})
         return dict(entry.get("chosen", {}))
 
@@ -173,6 +212,54 @@ def _tuning() -> dict[str, Any]:
         return json.loads(TUNING_FILE.read_text())
     except json.JSONDecodeError as err:
         raise ConfigError(f"not valid JSON ({err})", source=str(TUNING_FILE)) from None
+
+
+class TaskRunner:
+    """An :class:`EpisodicTask` as an :class:`~wamctl.episodes.EpisodeRunner` (closed-form tasks).
+
+    The task is deterministic: ``world_seed`` has nothing to act on.
+    """
+
+    def __init__(self, task: EpisodicTask) -> None:
+        self.task = task
+
+    def run_episode(self, params: np.ndarray, *, noise: np.ndarray | None = None,
+                    eps_t: np.ndarray | None = None, world_seed: int | None = None) -> EpisodeResult:
+        from wamctl.episodes import EpisodeResult
+
+        result = self.task.rollout(Sample(np.asarray(params, dtype=float), noise, eps_t))
+        rewards = np.asarray(result.rewards, dtype=float)
+        return EpisodeResult(rewards=rewards, learner_rewards=rewards, success=result.success,
+                             info=dict(result.info), score=self.task.score(rewards))
+
+    def positive_rewards(self, rewards: np.ndarray) -> np.ndarray:
+        return self.task.positive_rewards(rewards)
+
+
+def make_runner(backend: Backend | None, config: Mapping[str, Any],
+                notify: Callable[[str], None] | None = None) -> EpisodeRunner:
+    """The runner of a run's task from its JSON-able configuration.
+
+    Parameters
+    ----------
+    backend : Backend or None
+        Opened, created from ``config["backend"]`` by the caller
+        (:func:`wamctl.backend.create_backend`); None for closed-form tasks.
+    config : mapping
+        A run's ``config.json``: ``task`` (a :data:`TASKS` name) and
+        ``task_options`` (the task's :meth:`EpisodicTask.options`).
+    notify : callable, optional
+        Receives sentences for the operator (lost attempts, the ball not hanging).
+
+    Raises
+    ------
+    ConfigError
+        An unknown task, or a task that needs a backend without one.
+    """
+    task = load_task(str(config["task"]), **dict(config.get("task_options") or {}))
+    if task.needs_backend and backend is None:
+        raise ConfigError("the task runs on a robot: give it a backend", field="task", value=task.name)
+    return task.make_runner(backend, notify)
 
 
 def load_task(name: str, **options: Any) -> EpisodicTask:
@@ -201,4 +288,4 @@ def load_task(name: str, **options: Any) -> EpisodicTask:
     return task
 
 
-__all__ = ["TASKS", "TUNING_FILE", "EpisodicTask", "RolloutResult", "load_task"]
+__all__ = ["TASKS", "TUNING_FILE", "EpisodicTask", "RolloutResult", "TaskRunner", "load_task", "make_runner"]

@@ -71,9 +71,9 @@ class Kober1DTask(EpisodicTask):
         """The identity: the rewards are already in (0, 1]."""
         return np.asarray(rewards, dtype=float)
 
-    def noise_free_return(self, theta: np.ndarray) -> float:
+    def score(self, rewards: np.ndarray) -> float:
         """The mean per-step reward, as Kober's "Final Return"."""
-        return float(self.step_rewards(self.affine(theta)[Q]).mean())
+        return float(np.mean(rewards))
 
 
 TASK = Kober1DTask

@@ -43,7 +43,7 @@ plot exp(R) ∈ (0, 1] for every method (1 would be upright and still from t = 0
 from __future__ import annotations
 
 import math
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -74,6 +74,8 @@ TORQUE_WEIGHT = 0.1
 #: Shape parameters of the DMP (plus one goal).
 N_BASIS = 9
 UPRIGHT = math.pi
+#: A swing-up succeeds if it ends this close to upright [rad].
+UPRIGHT_TOLERANCE = 0.1
 
 
 def demonstration(dt: float = DT, duration: float = DURATION) -> tuple[np.ndarray, np.ndarray]:
@@ -185,9 +187,11 @@ class SwingUpTask(EpisodicTask):
         return self.dmp.structure(include_goal=True)
 
     def rollout(self, sample: Sample) -> RolloutResult:
+        """Success: the pendulum ends within :data:`UPRIGHT_TOLERANCE` of upright."""
         signals = self.simulate_params(sample.params, sample.noise, sample.eps_t)
         final_error = abs(float(np.angle(np.exp(1j * (signals["theta"][-1] - UPRIGHT)))))
-        return RolloutResult(rewards=signals["rewards"], info={"upright_at_end": final_error < 0.1})
+        upright = final_error < UPRIGHT_TOLERANCE
+        return RolloutResult(rewards=signals["rewards"], info={"upright_at_end": upright}, success=upright)
 
     def positive_rewards(self, rewards: np.ndarray) -> np.ndarray:
         """exp(R) at the last step and 0 before (the paper's transformation of the complete return)."""
@@ -195,16 +199,9 @@ class SwingUpTask(EpisodicTask):
         out[-1] = math.exp(float(np.sum(rewards)))
         return out
 
-    def noise_free_return(self, theta: np.ndarray) -> float:
-        """exp(R) of θ without exploration, in (0, 1]."""
-        return math.exp(float(self.simulate_params(theta)["rewards"].sum()))
-
-    def summarize(self, infos: list[dict[str, Any]]) -> dict[str, float | None]:
-        """Share of exploratory rollouts ending upright, and the first such rollout."""
-        upright = [bool(i.get("upright_at_end")) for i in infos]
-        first = next((k for k, ok in enumerate(upright) if ok), None)
-        return {"upright_rate": float(np.mean(upright)) if upright else None,
-                "first_upright_rollout": None if first is None else float(first)}
+    def score(self, rewards: np.ndarray) -> float:
+        """exp(R), in (0, 1]: what the paper's Fig. 3 plots."""
+        return math.exp(float(np.sum(rewards)))
 
 
 TASK = SwingUpTask

@@ -1,13 +1,15 @@
-"""``ballcup`` in the learning benchmark: the EpisodicTask protocol and the run summary."""
+"""``ballcup`` as a task: its JSON-able options, its runner on a backend, the benchmark protocol."""
 from __future__ import annotations
+
+import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from wamctl import tasks
-
-pytestmark = pytest.mark.skipif(not hasattr(tasks, "EpisodicTask"),
-                                reason="the benchmark's task protocol (tasks.EpisodicTask) is not merged yet")
+from wamctl.backend import create_backend
 
 
 @pytest.fixture(autouse=True)
@@ -31,22 +33,47 @@ def test_protocol_shapes_and_the_imitation_return(task):
     result = task.rollout(Sample(theta))
     assert result.rewards.shape == (structure.features.shape[0],)
     assert result.rewards.sum() == pytest.approx(task.noise_free_return(theta))
-    assert 0 < result.rewards.sum() < 1 and not result.info["success"]
+    assert 0 < result.rewards.sum() < 1 and result.success is False
     np.testing.assert_array_equal(task.positive_rewards(result.rewards), result.rewards)
 
 
-def test_summary_reports_first_success_and_success_within_100(task):
-    infos = [{"success": False}] * 40 + [{"success": True}] + [{"success": False}] * 59
-    summary = task.summarize(infos)
-    assert summary["first_success"] == 41 and summary["success_within_100"] == 1.0
-    assert summary["successes"] == 1.0 and summary["success_rate_last_10"] == 0.0
-    never = task.summarize([{"success": False}] * 100)
-    assert never["first_success"] is None and never["success_within_100"] == 0.0
+def test_the_runner_is_built_from_json_in_another_process(task):
+    """What the real-time child of a wall-clock run needs: the backend and the runner
+    from JSON-able data alone (no MjSpec crossing the process boundary)."""
+    config = json.loads(json.dumps({"task": "ballcup", "task_options": task.options(),
+                                    "backend": {"name": "sim", **task.backend_options()}}))
+    code = (
+        "import json, sys\n"
+        "from wamctl.backend import create_backend\n"
+        "from wamctl.tasks import load_task, make_runner\n"
+        "config = json.loads(sys.stdin.read())\n"
+        "spec = dict(config['backend'])\n"
+        "backend = create_backend(spec.pop('name'), **spec)\n"
+        "runner = make_runner(backend, config, notify=print)\n"
+        "theta0 = load_task('ballcup', **config['task_options']).initial_params()\n"
+        "r = runner.run_episode(theta0)\n"
+        "print(json.dumps({'return': r.ret, 'ticks': r.info['ticks']}))\n")
+    done = subprocess.run([sys.executable, "-c", code], input=json.dumps(config), capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    child = json.loads(done.stdout.strip().splitlines()[-1])
+    with create_backend("sim", **task.backend_options()) as backend:
+        here = tasks.make_runner(backend, config).run_episode(task.initial_params())
+    assert child == {"return": here.ret, "ticks": here.info["ticks"]}     # the same rollout, bit for bit
 
 
-def test_power_defaults_use_the_tasks_exploration(task):
+def test_options_rebuild_the_same_task(task):
+    again = tasks.load_task("ballcup", **json.loads(json.dumps(task.options())))
+    np.testing.assert_array_equal(again.initial_params(), task.initial_params())
+    assert again.config == task.config and again.settings == task.settings
+    with pytest.raises(ValueError, match="unknown scene field"):
+        tasks.load_task("ballcup", scene={"cup_radius": 0.1})
+
+
+def test_power_defaults_use_the_tasks_exploration_and_blind_shares_it(task):
     from wamctl.tasks.ballcup import EXPLORATION_SIGMA
 
     hyper = task.default_hyper("power")
     assert len(hyper["sigma"]) == 7 * 31
     assert hyper["sigma"][0] == EXPLORATION_SIGMA[0] and hyper["sigma"][-1] == EXPLORATION_SIGMA[-1]
+    assert task.default_hyper("blind") == {"sigma": hyper["sigma"]}

@@ -57,7 +57,7 @@ def test_a_run_is_a_pure_function_of_its_spec():
     assert not np.array_equal(first[0].curve, first[1].curve)
     assert {r.curve[0] for r in first} == {first[0].curve[0]}
     assert first[0].curve.shape == (len(specs[0].eval_points),)
-    assert first[0].rollout_returns.shape == (40,)
+    assert first[0].rollout_returns.shape == (41,)      # Kober's rollout 0, then 40
 
 
 def test_power_learns_kober1d():
@@ -66,12 +66,22 @@ def test_power_learns_kober1d():
     assert curve[0] == pytest.approx(0.765, abs=1e-3) and curve[-1] > 0.85
 
 
-def test_summaries_of_tasks_are_aggregated_over_runs():
-    specs = make_specs("swingup", ["power"], {"power": {"sigma": [40.0] * 9 + [0.1]}}, runs=2, rollouts=12, seed=0)
-    summary = summarize_method(run_many(specs))
-    per_run = summary["task_summary"]["upright_rate"]["per_run"]
-    assert len(per_run) == 2 and all(0 <= v <= 1 for v in per_run)
-    assert summary["task_summary"]["upright_rate"]["mean"] == pytest.approx(np.mean(per_run))
+def test_success_is_aggregated_over_runs_from_each_runs_one_summary():
+    from wamctl.summary import RunSummary
+
+    specs = make_specs("swingup", ["power"], {"power": {"sigma": [40.0] * 9 + [0.1]}}, runs=3, rollouts=30,
+                       seed=0, eval_every=5)
+    results = run_many(specs)
+    summary = summarize_method(results, success_at=(10, 30))
+    firsts = [RunSummary.from_dict(r.summary).first_success for r in results]
+    assert summary["success"]["first_success"]["per_run"] == firsts
+    assert summary["success"]["first_success"]["reached"] == sum(f is not None for f in firsts)
+    assert set(summary["success"]["mean_success_at"]) == {"10", "30"}
+    for r in results:   # the mean was evaluated at the curve's points and every 5 rollouts
+        assert {e["after"] for e in r.summary["evaluations"]} >= set(range(0, 31, 5)) | set(r.spec.eval_points)
+    reach = summarize_method(run_many(make_specs("reach", ["power"], {"power": {"sigma": 100.0}}, runs=1,
+                                                 rollouts=10, seed=0)))
+    assert "success" not in reach                 # no success criterion: no success table
 
 
 def test_bench_end_to_end(capsys, tmp_path):

@@ -46,3 +46,15 @@ def test_a_run_directory_appears_whole_or_not_at_all(tmp_path, monkeypatch):
     (tmp_path / "empty").mkdir()   # an existing empty directory may be the target
     store.RunStore.create(tmp_path / "empty", {"format": "y"})
     assert (tmp_path / "empty" / "config.json").is_file()
+
+
+def test_kill9_of_a_closed_form_task_with_a_batch_learner_loses_nothing(tmp_path):
+    """`wamctl learn reach --method enac` killed with SIGKILL anywhere, then resumed,
+    ends with the uninterrupted run's records and returns (the same episode stack as
+    Ball-in-a-Cup)."""
+    report = kill9.run(trials=3, seed=5, rollouts=300, workdir=tmp_path, task="reach", method="enac")
+    assert report.trials == 3 and report.rollouts_lost == 0 and report.records_changed == 0
+    assert report.resumed_equal_uninterrupted == 3, report.details
+    assert all(t["problems"] == [] and t["records_after"] == 301 for t in report.details)
+    assert report.damaged_record["ok"], report.damaged_record
+    assert report.disk_full is None and report.ok

@@ -46,7 +46,7 @@ def mean_return(theta) -> float:
 
 # ----------------------------------------------------------------------------- registry
 def test_registry_lists_all_methods():
-    assert set(LEARNERS) == {"power", "fdg", "vpg", "enac", "rwr", "pibb", "cmaes"}
+    assert set(LEARNERS) == {"power", "fdg", "vpg", "enac", "rwr", "pibb", "cmaes", "blind"}
 
 
 def test_unknown_learner_lists_valid_names():
@@ -181,6 +181,7 @@ TASK_HYPER = {
     "rwr": dict(sigma=0.3),
     "pibb": dict(sigma=0.3, batch_size=10),
     "cmaes": dict(sigma=0.3),
+    "blind": dict(sigma=0.3),
 }
 BUDGET = 600
 
@@ -191,7 +192,7 @@ def run(learner, n_rollouts: int):
         learner.tell(sample, task_rewards(sample))
 
 
-@pytest.mark.parametrize("name", sorted(LEARNERS))
+@pytest.mark.parametrize("name", sorted(set(LEARNERS) - {"blind"}))
 def test_each_learner_improves_the_quadratic_task(name):
     theta0 = np.zeros(6)
     learner = make_learner(name, theta0, STRUCTURE, seed=1, **TASK_HYPER[name])
@@ -314,9 +315,9 @@ def test_vpg_gpomdp_time_variant_baseline_by_hand():
     psi = [scores_by_hand(s.noise, sigma) for s in samples]
     g = np.zeros(2)
     for h in range(2):
-        for l in range(2):
-            cum = [p[: l + 1, h].sum() for p in psi]
-            ar = [r[l] / 2 for r in TINY_REWARDS]              # a_l = 1/T
+        for step in range(2):
+            cum = [p[: step + 1, h].sum() for p in psi]
+            ar = [r[step] / 2 for r in TINY_REWARDS]              # a_l = 1/T
             b = sum(c**2 * x for c, x in zip(cum, ar)) / sum(c**2 for c in cum)
             g[h] += sum(c * (x - b) for c, x in zip(cum, ar)) / 3
     np.testing.assert_allclose(learner.mean, g, rtol=1e-10)
@@ -441,3 +442,33 @@ def test_power_goal_parameters_use_the_return_weighted_form():
         learner.tell(Sample(p), r)
     R = [r.mean() for r in TINY_REWARDS[:2]]
     np.testing.assert_allclose(learner.mean[2], (R[0] * 0.3 - R[1] * 0.6) / (R[0] + R[1]), rtol=1e-9)
+
+
+def test_blind_sampling_never_learns_and_explores_around_theta0():
+    theta0 = np.linspace(-1, 1, 6)
+    blind = make_learner("blind", theta0, STRUCTURE, seed=4, sigma=0.3)
+    draws = []
+    for _ in range(400):
+        sample = blind.ask()
+        draws.append(sample.params)
+        blind.tell(sample, task_rewards(sample))
+    np.testing.assert_array_equal(blind.mean, theta0)     # told 400 times, moved not at all
+    draws = np.array(draws)
+    np.testing.assert_allclose(draws.mean(axis=0), theta0, atol=0.06)
+    np.testing.assert_allclose(draws.std(axis=0), 0.3, rtol=0.15)
+
+
+def test_rollout_0_joins_powers_memory_and_only_there():
+    """Kober's first rollout: the mean, noise-free, observed (not told); PoWER keeps it,
+    a batch learner ignores it."""
+    power = make_learner("power", np.zeros(6), STRUCTURE, seed=2, sigma=0.3)
+    initial = power.initial_sample()
+    np.testing.assert_array_equal(initial.params, power.mean)
+    power.observe(initial, task_rewards(initial))
+    assert power.n_told == 0 and len(power.memory) == 1
+    np.testing.assert_array_equal(power.mean, np.zeros(6))   # ε = 0: the mean stays
+    fresh = make_learner("power", np.zeros(6), STRUCTURE, seed=2, sigma=0.3)
+    np.testing.assert_array_equal(power.ask().params, fresh.ask().params)   # no randomness used
+    enac = make_learner("enac", np.zeros(6), STRUCTURE, seed=2, **TASK_HYPER["enac"])
+    enac.observe(enac.initial_sample(), task_rewards(enac.initial_sample()))
+    assert enac.n_told == 0 and enac.ask().info["generation"] == 0

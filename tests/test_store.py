@@ -121,7 +121,7 @@ def test_gaps_and_stray_files_are_reported(tmp_path):
 
 
 def test_open_removes_crash_leftovers(tmp_path):
-    store = RunStore.create(tmp_path / "run", {})
+    RunStore.create(tmp_path / "run", {})
     leftover = tmp_path / "run" / "rollouts" / ".tmp-abc.npz"
     leftover.write_bytes(b"half a record")
     assert RunStore.open(tmp_path / "run").record_indices() == []

@@ -230,7 +230,9 @@ def test_swingup_reward_by_hand():
     assert swing_mod.step_rewards(np.array([0, 3 * math.pi]), np.zeros(2), np.zeros(1))[0] == pytest.approx(0.0)
 
 
-def test_swingup_summary(swing):
-    infos = [{"upright_at_end": False}, {"upright_at_end": True}, {"upright_at_end": True}, {}]
-    assert swing.summarize(infos) == {"upright_rate": 0.5, "first_upright_rollout": 1.0}
-    assert swing.summarize([{"upright_at_end": False}])["first_upright_rollout"] is None
+def test_swingup_success_is_ending_upright(swing):
+    result = swing.rollout(Sample(swing.initial_params()))
+    final = swing.simulate_params(swing.initial_params())["theta"][-1]
+    upright = abs(float(np.angle(np.exp(1j * (final - math.pi))))) < swing_mod.UPRIGHT_TOLERANCE
+    assert result.success is upright and result.info["upright_at_end"] is upright
+    assert swing.score(result.rewards) == pytest.approx(math.exp(float(np.sum(result.rewards))))

@@ -5,14 +5,16 @@ Usage::
 
     python tools/compare_runs.py runs/sim-seed0 runs/can-seed0 [--plot compare.png]
 
-Prints one JSON object: per run its backend (and CAN settings), rollouts,
-first success, successes, the success rate and mean return of the first and
-last ten rollouts, failed rollouts and attempts lost to transient faults.
-``--plot`` draws the return per rollout of every run (dots, successes filled,
-with the running mean of ten) in one figure.
+Prints one JSON object: per run its task, method, backend (and CAN settings),
+rollouts, first success, consistent success of the mean, the blind
+baseline's first success, successes, the success rate and mean return of the
+first and last ten rollouts, failed rollouts and attempts lost to transient
+faults. ``--plot`` draws the return per rollout of every run (dots, successes
+filled, with the running mean of ten) in one figure.
 
-Reads only ``config.json`` and ``summary.json``; a run directory without them
-is named in the error (exit 2).
+Reads only ``config.json`` and ``summary.json`` (through the one success
+summary, :class:`wamctl.summary.RunSummary`: nothing is judged twice); a run
+directory without them is named in the error (exit 2).
 """
 from __future__ import annotations
 
@@ -25,6 +27,10 @@ from typing import Any
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
 WINDOW = 10
 
 
@@ -36,9 +42,9 @@ def load(run: Path) -> dict[str, Any]:
         try:
             out[name] = json.loads(path.read_text())
         except FileNotFoundError:
-            raise SystemExit(f"compare_runs: {path}: missing (not a `wamctl learn` run directory?)")
+            raise SystemExit(f"compare_runs: {path}: missing (not a `wamctl learn` run directory?)") from None
         except json.JSONDecodeError as err:
-            raise SystemExit(f"compare_runs: {path}: not JSON ({err})")
+            raise SystemExit(f"compare_runs: {path}: not JSON ({err})") from None
     summary = out["summary.json"]
     for field in ("returns", "success"):
         if not isinstance(summary.get(field), list):
@@ -47,22 +53,28 @@ def load(run: Path) -> dict[str, Any]:
 
 
 def describe(run: Path, data: dict[str, Any]) -> dict[str, Any]:
-    config, summary = data["config.json"], data["summary.json"]
-    returns = np.asarray(summary["returns"], dtype=float)
-    success = np.asarray(summary["success"], dtype=bool)
+    from wamctl.summary import RunSummary
+
+    config = data["config.json"]
+    summary = RunSummary.from_dict(data["summary.json"])
+    returns = np.asarray(summary.returns[1:], dtype=float)          # the learning rollouts 1 … N
+    success = np.asarray([bool(s) for s in summary.success[1:]], dtype=bool)
     backend = dict(config.get("backend") or {})
+    backend.pop("scene", None)
     n = returns.size
     head, tail = slice(0, min(WINDOW, n)), slice(max(0, n - WINDOW), n)
     return {
-        "run": str(run), "backend": backend.pop("name", None), "backend_options": backend,
-        "seed": config.get("seed"), "rollouts": int(n), "first_success": summary.get("first_success"),
+        "run": str(run), "task": config.get("task"), "method": config.get("method"),
+        "backend": backend.pop("name", None), "backend_options": backend,
+        "seed": config.get("seed"), "rollouts": int(n), "first_success": summary.first_success,
+        "consistent_success": summary.consistent_success, "blind_first_success": summary.blind_first_success,
         "successes": int(success.sum()),
         f"success_rate_first_{WINDOW}": round(float(success[head].mean()), 3) if n else None,
-        f"success_rate_last_{WINDOW}": round(float(success[tail].mean()), 3) if n else None,
+        f"success_rate_last_{WINDOW}": summary.recent_success_rate(WINDOW),
         f"mean_return_first_{WINDOW}": round(float(returns[head].mean()), 4) if n else None,
         f"mean_return_last_{WINDOW}": round(float(returns[tail].mean()), 4) if n else None,
         "best_return": round(float(returns.max()), 4) if n else None,
-        "failed": len(summary.get("failed") or []), "lost_attempts": int(summary.get("lost_attempts") or 0),
+        "failed": len(summary.failed), "lost_attempts": summary.lost_attempts,
     }
 
 
@@ -79,8 +91,8 @@ def plot(rows: list[dict[str, Any]], data: list[dict[str, Any]], path: Path) -> 
     for i, (row, d) in enumerate(zip(rows, data)):
         color = f"C{i}"
         returns = np.asarray(d["summary.json"]["returns"], dtype=float)
-        success = np.asarray(d["summary.json"]["success"], dtype=bool)
-        x = np.arange(1, returns.size + 1)
+        success = np.asarray([bool(s) for s in d["summary.json"]["success"]], dtype=bool)
+        x = np.arange(returns.size)          # rollout 0 is the noise-free imitation
         label = f"{row['backend']} (seed {row['seed']}): {row['successes']} successes"
         ax.plot(x[~success], returns[~success], "o", ms=3, mfc="none", color=color, alpha=0.6)
         ax.plot(x[success], returns[success], "o", ms=4, color=color, alpha=0.8)

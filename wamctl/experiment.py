@@ -2,23 +2,25 @@
 
 One *learning run* is fully described by a :class:`RunSpec` (task, method,
 hyper-parameters, seed, rollout budget, evaluation points); :func:`run_learning`
-turns it into a :class:`RunResult` (the learning curve and the task's per-run
-summary) and depends on nothing else, so a run gives the same numbers in this
-process, in a worker process or on a Dask worker. :func:`run_many` fans a list of
-specs out to an executor and returns the results in spec order.
+turns it into a :class:`RunResult` (the learning curve and the run's
+:class:`~wamctl.summary.RunSummary`) and depends on nothing else, so a run gives
+the same numbers in this process, in a worker process or on a Dask worker.
+:func:`run_many` fans a list of specs out to an executor and returns the
+results in spec order.
 
-The loop of one run, for k = 0 … N−1 rollouts::
-
-    if k is an evaluation point:  curve ← task.noise_free_return(learner.mean)
-    sample  = learner.ask()
-    result  = task.rollout(sample)                        # native rewards r_t, shape (T,)
-    rewards = task.positive_rewards(result.rewards)       # only if the learner needs r ≥ 0
-    learner.tell(sample, rewards)
-
-and a last evaluation after N rollouts. Evaluations never feed the learner.
+A run is the loop of ``wamctl learn``: the same
+:class:`~wamctl.episodes.EpisodeManager` (Kober's noise-free rollout 0 first,
+one update per rollout, the learner's mean evaluated at ``eval_points`` and
+every ``eval_every`` rollouts) on the task's runner
+(:meth:`~wamctl.tasks.EpisodicTask.make_runner`; a simulator for Ball-in-a-Cup),
+only with a :class:`~wamctl.episodes.NullStore` instead of a run directory:
+nobody reads the records of a benchmark's thousands of rollouts. The curve is
+the evaluated measure (:meth:`~wamctl.tasks.EpisodicTask.score`) of the mean at
+``eval_points``; evaluations never feed the learner.
 """
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -49,16 +51,22 @@ class RunSpec:
     hyper : tuple of (str, value) pairs
         Learner hyper-parameters (a tuple so the spec is hashable and picklable).
     seed : numpy.random.SeedSequence
-        The run's own seed; the learner's generator is ``default_rng(seed)``.
+        The run's own seed; the learner's generator is ``default_rng(seed)`` and the
+        world seeds derive from its first 32-bit word.
     rollouts : int
-        Rollout budget N.
+        Rollout budget N (learning rollouts after Kober's rollout 0).
     eval_points : tuple of int
-        Numbers of rollouts (0 … N, increasing) after which the noise-free return
-        of the learner's mean is measured.
+        Numbers of rollouts (0 … N, increasing) after which the mean is evaluated
+        for the curve.
     task_options : tuple of (str, value) pairs
         Keyword options of :func:`wamctl.tasks.load_task`.
     run_index : int
         Position of this run among the runs of its method (for bookkeeping only).
+    eval_every : int
+        Further evaluations after every this many rollouts (0: none), for the
+        consistent success of a task with a success criterion.
+    world_noise : bool
+        Seeded world noise in every rollout (a task that simulates it).
     """
 
     task: str
@@ -69,6 +77,8 @@ class RunSpec:
     eval_points: tuple[int, ...]
     task_options: tuple[tuple[str, Any], ...] = ()
     run_index: int = 0
+    eval_every: int = 0
+    world_noise: bool = False
 
 
 @dataclass
@@ -79,11 +89,12 @@ class RunResult:
     ----------
     spec : RunSpec
     curve : ndarray, shape (len(spec.eval_points),)
-        Noise-free return of the learner's mean at each evaluation point.
+        The evaluated measure of the learner's mean at each evaluation point.
     summary : dict
-        :meth:`tasks.EpisodicTask.summarize` of the run's rollout infos.
-    rollout_returns : ndarray, shape (N,)
-        The native return Σ_t r_t of every exploratory rollout, in order.
+        The run's :meth:`~wamctl.summary.RunSummary.to_dict` (first and consistent
+        success, success rates, evaluations).
+    rollout_returns : ndarray, shape (N + 1,)
+        The native return of rollout 0 and of every exploratory rollout, in order.
     cpu_s : float
         Process CPU time of the run, in s.
     """
@@ -117,12 +128,39 @@ def eval_points(rollouts: int, n: int = DEFAULT_N_EVAL) -> tuple[int, ...]:
 
 
 @lru_cache(maxsize=8)
-def _cached_task(name: str, options: tuple[tuple[str, Any], ...]) -> EpisodicTask:
+def cached_task(name: str, options: tuple[tuple[str, Any], ...]) -> EpisodicTask:
     # One task per process: building a task can cost more than a rollout
     # (imitation, the affine rollout map), and tasks are deterministic.
     from wamctl.tasks import load_task
 
-    return load_task(name, **dict(options))
+    return load_task(name, **_thaw(options))
+
+
+@lru_cache(maxsize=8)
+def cached_runner(name: str, options: tuple[tuple[str, Any], ...]) -> Any:
+    # One runner (and, for a robot task, one simulator) per process, reused by its runs:
+    # every rollout starts from a reset, so runs do not see each other.
+    task = cached_task(name, options)
+    if not task.needs_backend:
+        return task.make_runner()
+    from wamctl.backend import create_backend
+
+    return task.make_runner(create_backend("sim", **task.backend_options()))
+
+
+def _thaw(options: tuple[tuple[str, Any], ...]) -> dict[str, Any]:
+    return {k: json.loads(v[len(_FROZEN):]) if isinstance(v, str) and v.startswith(_FROZEN) else v
+            for k, v in options}
+
+
+#: Marker of a JSON-frozen option value (dicts are not hashable).
+_FROZEN = "json:"
+
+
+def freeze_options(options: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
+    """Task options as a hashable, picklable tuple (dict values as JSON strings)."""
+    return tuple(sorted((k, _FROZEN + json.dumps(v, sort_keys=True) if isinstance(v, (dict, list)) else v)
+                        for k, v in options.items()))
 
 
 def run_learning(spec: RunSpec) -> RunResult:
@@ -131,38 +169,33 @@ def run_learning(spec: RunSpec) -> RunResult:
     Returns
     -------
     RunResult
-        The curve at ``spec.eval_points``, the task's summary and the returns of
-        all exploratory rollouts.
+        The curve at ``spec.eval_points``, the run's summary and the returns of
+        all rollouts.
     """
     from wamctl.learners import make_learner
 
+    from .episodes import EpisodeManager, EvaluationPlan, NullStore, evaluation_points
+
     start = time.process_time()
-    task = _cached_task(spec.task, spec.task_options)
+    task = cached_task(spec.task, spec.task_options)
+    runner = cached_runner(spec.task, spec.task_options)
     rng = np.random.default_rng(spec.seed)
     learner = make_learner(spec.method, task.initial_params(), structure=task.structure(),
                            seed=rng, **dict(spec.hyper))
-    evaluate_at = set(spec.eval_points)
-    curve: list[float] = []
-    infos: list[dict[str, Any]] = []
-    returns = np.empty(spec.rollouts)
-    for k in range(spec.rollouts):
-        if k in evaluate_at:
-            curve.append(task.noise_free_return(learner.mean))
-        sample = learner.ask()
-        result = task.rollout(sample)
-        returns[k] = float(np.sum(result.rewards))
-        rewards = task.positive_rewards(result.rewards) if learner.needs_positive_rewards else result.rewards
-        learner.tell(sample, rewards)
-        infos.append(result.info)
-    if spec.rollouts in evaluate_at:
-        curve.append(task.noise_free_return(learner.mean))
-    return RunResult(spec=spec, curve=np.asarray(curve, dtype=float), summary=task.summarize(infos),
-                     rollout_returns=returns, cpu_s=time.process_time() - start)
+    plan = EvaluationPlan(every=spec.eval_every, at=tuple(spec.eval_points))
+    seed = int(spec.seed.generate_state(1)[0])
+    manager = EpisodeManager(runner, learner, NullStore(), seed, plan=plan, world_noise=spec.world_noise)
+    summary = manager.run(spec.rollouts)
+    curve = evaluation_points(summary.evaluations, spec.eval_points)
+    return RunResult(spec=spec, curve=np.asarray(curve, dtype=float), summary=summary.to_dict(),
+                     rollout_returns=np.asarray(summary.returns, dtype=float),
+                     cpu_s=time.process_time() - start)
 
 
 def make_specs(task: str, methods: Sequence[str], hyper: Mapping[str, Mapping[str, Any]], runs: int,
                rollouts: int, seed: int, *, n_eval: int = DEFAULT_N_EVAL,
-               task_options: Mapping[str, Any] | None = None) -> list[RunSpec]:
+               task_options: Mapping[str, Any] | None = None, eval_every: int = 0,
+               world_noise: bool = False) -> list[RunSpec]:
     """The ``len(methods) × runs`` specs of a benchmark.
 
     Run r of every method gets the same child seed ``SeedSequence(seed).spawn(runs)[r]``
@@ -170,10 +203,10 @@ def make_specs(task: str, methods: Sequence[str], hyper: Mapping[str, Mapping[st
     """
     children = np.random.SeedSequence(seed).spawn(runs)
     points = eval_points(rollouts, n_eval)
-    options = tuple(sorted((task_options or {}).items()))
+    options = freeze_options(dict(task_options or {}))
     return [RunSpec(task=task, method=m, hyper=tuple(sorted(dict(hyper.get(m, {})).items())),
                     seed=children[r], rollouts=rollouts, eval_points=points,
-                    task_options=options, run_index=r)
+                    task_options=options, run_index=r, eval_every=eval_every, world_noise=world_noise)
             for m in methods for r in range(runs)]
 
 
@@ -200,7 +233,8 @@ def run_many(specs: Sequence[RunSpec], executor: Executor | None = None,
     return [r for r in ordered if r is not None]
 
 
-def rollouts_to_fraction(x: Sequence[int], curve: Sequence[float], fraction: float = 0.95) -> int | None:
+def rollouts_to_fraction(x: Sequence[int], curve: Sequence[float] | np.ndarray,
+                         fraction: float = 0.95) -> int | None:
     """First rollout count at which ``curve`` has made ``fraction`` of its total improvement.
 
     The improvement is measured from ``curve[0]`` to ``curve[-1]``; ``None`` if
@@ -227,8 +261,39 @@ def progress_measure(curve: Sequence[float], log_cost: bool) -> np.ndarray:
         return np.where(values < 0, -np.log10(np.maximum(-values, 1e-300)), np.inf)
 
 
-def summarize_method(results: Iterable[RunResult], log_cost: bool = False) -> dict[str, Any]:
-    """Mean, std and median curve over runs, finals, and the task summaries over runs.
+def censored_quartiles(values: Sequence[int | None]) -> dict[str, Any]:
+    """Median and quartiles of "rollouts until …" over runs, a run that never got there counting as ∞.
+
+    A quantile that falls on such a run is None ("not within the budget").
+    """
+    x = np.array([math.inf if v is None else float(v) for v in values])
+    out: dict[str, Any] = {"per_run": list(values), "reached": int(np.isfinite(x).sum()), "runs": int(x.size)}
+    for name, q in (("q25", 0.25), ("median", 0.5), ("q75", 0.75)):
+        value = float(np.quantile(x, q, method="inverted_cdf")) if x.size else math.inf
+        out[name] = value if math.isfinite(value) else None
+    return out
+
+
+def success_statistics(results: Sequence[RunResult], at: Sequence[int]) -> dict[str, Any] | None:
+    """Per method: first and consistent success (:func:`censored_quartiles`), and the share of
+    runs whose mean succeeds after each of ``at`` rollouts; None for a task without success."""
+    from .summary import RunSummary
+
+    summaries = [RunSummary.from_dict(r.summary) for r in results]
+    if not any(s.has_criterion for s in summaries):
+        return None
+    out: dict[str, Any] = {
+        "first_success": censored_quartiles([s.first_success for s in summaries]),
+        "consistent_success": censored_quartiles([s.consistent_success for s in summaries]),
+        "mean_success_at": {str(n): float(np.mean([bool(s.success_after(n)) for s in summaries])) for n in at},
+        "success_rate_last_10": [s.recent_success_rate() for s in summaries],
+    }
+    return out
+
+
+def summarize_method(results: Iterable[RunResult], log_cost: bool = False,
+                     success_at: Sequence[int] = ()) -> dict[str, Any]:
+    """Mean, std and median curve over runs, finals, and the success statistics over runs.
 
     ``rollouts_to_95pct`` is judged on :func:`progress_measure` of the mean curve.
     """
@@ -247,18 +312,12 @@ def summarize_method(results: Iterable[RunResult], log_cost: bool = False) -> di
         "hyper": dict(results[0].spec.hyper),
         "cpu_s": float(sum(r.cpu_s for r in results)),
     }
-    keys = sorted({k for r in results for k in r.summary})
-    if keys:
-        summaries: dict[str, Any] = {}
-        for key in keys:
-            values = [r.summary.get(key) for r in results]
-            finite = [float(v) for v in values if v is not None and math.isfinite(float(v))]
-            summaries[key] = {"per_run": values,
-                              "mean": float(np.mean(finite)) if finite else None,
-                              "median": float(np.median(finite)) if finite else None}
-        out["task_summary"] = summaries
+    success = success_statistics(results, success_at)
+    if success is not None:
+        out["success"] = success
     return out
 
 
-__all__ = ["DEFAULT_N_EVAL", "RunResult", "RunSpec", "eval_points", "make_specs", "run_learning",
-           "run_many", "progress_measure", "rollouts_to_fraction", "summarize_method"]
+__all__ = ["DEFAULT_N_EVAL", "RunResult", "RunSpec", "censored_quartiles", "eval_points", "freeze_options",
+           "make_specs", "progress_measure", "rollouts_to_fraction", "run_learning", "run_many",
+           "success_statistics", "summarize_method"]

@@ -4,12 +4,14 @@ A learning run is a directory::
 
     RUN/
       config.json          what was run (task, learner, seed, hyper-parameters, policy)
-      rollouts/00001.npz   one record per rollout, 1-based, written once, never changed
-      rollouts/00002.npz
+      rollouts/00000.npz   rollout 0: the noise-free initial policy (the imitation)
+      rollouts/00001.npz   one record per rollout, written once, never changed
       ...
-      summary.json         seed, returns, successes, first success (rewritten each rollout)
+      evaluations.json     the learner's mean evaluated every k rollouts (rewritten each time)
+      summary.json         returns, successes, first and consistent success (rewritten each rollout)
       learner.npz          the learner's mean after the last update (for replay/inspection)
-      returns.png          return per rollout, written at the end
+      blind/               the blind baseline: a run directory of σ-perturbations of θ0
+      returns.png          the learning plot, written at the end
 
 Every file is written atomically (:func:`atomic_write_bytes`: a temporary file
 in the same directory, flushed and ``fsync``-ed, then ``os.replace``-d over the
@@ -42,11 +44,12 @@ from .errors import RunDirectoryError
 
 CONFIG_FILE = "config.json"
 SUMMARY_FILE = "summary.json"
+EVALUATIONS_FILE = "evaluations.json"
 LEARNER_FILE = "learner.npz"
 ROLLOUT_DIR = "rollouts"
-#: Record file names: five digits, 1-based (``00001.npz``).
+#: Record file names: five digits, from 0 (``00000.npz``: rollout 0).
 RECORD_DIGITS = 5
-_RECORD_RE = re.compile(r"^(\d{%d})\.npz$" % RECORD_DIGITS)
+_RECORD_RE = re.compile(rf"^(\d{{{RECORD_DIGITS}}})\.npz$")
 _META_KEY = "meta"
 #: Prefix of temporary files; leftovers of a crash are removed on open.
 _TMP_PREFIX = ".tmp-"
@@ -146,7 +149,7 @@ def npz_bytes(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None =
             raise ValueError(f"array {name!r} has dtype object; records hold plain arrays only")
     payload[_META_KEY] = np.array(json.dumps(jsonable(dict(meta or {})), allow_nan=False,
                                              default=_json_default))
-    np.savez(buffer, **payload)
+    np.savez(buffer, **payload)  # type: ignore[arg-type]  # numpy's stub mistakes the names for flags
     return buffer.getvalue()
 
 
@@ -277,13 +280,14 @@ class RunStore:
 
     # -- rollouts -------------------------------------------------------------------------
     def record_path(self, index: int) -> Path:
-        """``rollouts/NNNNN.npz`` of 1-based rollout ``index``."""
-        if index < 1:
-            raise ValueError(f"rollout numbers start at 1, got {index}")
+        """``rollouts/NNNNN.npz`` of rollout ``index`` (0: the noise-free rollout 0)."""
+        if index < 0:
+            raise ValueError(f"rollout numbers start at 0, got {index}")
         return self.path / ROLLOUT_DIR / f"{index:0{RECORD_DIGITS}d}.npz"
 
     def record_indices(self) -> list[int]:
-        """The stored rollout numbers, checked to be exactly 1..n.
+        """The stored rollout numbers, checked to be consecutive (from 0, or from 1 in a
+        run without rollout 0 such as a blind baseline).
 
         Raises
         ------
@@ -299,7 +303,7 @@ class RunStore:
                                         f"named like 00001.npz)")
             indices.append(int(match.group(1)))
         indices.sort()
-        for expected, found in enumerate(indices, start=1):
+        for expected, found in enumerate(indices, start=indices[0] if indices and indices[0] <= 1 else 0):
             if found != expected:
                 raise RunDirectoryError(f"{self.record_path(expected)}: missing, but later records "
                                         f"exist (first later one: {self.record_path(found).name})")
@@ -354,6 +358,34 @@ class RunStore:
             return {}
         except (OSError, json.JSONDecodeError) as err:
             raise RunDirectoryError(f"{path}: damaged ({err})") from None
+
+    def write_evaluations(self, evaluations: list[dict[str, Any]]) -> Path:
+        """The evaluations of the learner's mean so far (``evaluations.json``)."""
+        return atomic_write_json(self.path / EVALUATIONS_FILE, {"evaluations": list(evaluations)})
+
+    def read_evaluations(self) -> list[dict[str, Any]]:
+        """What :meth:`write_evaluations` wrote ([] if nothing yet)."""
+        path = self.path / EVALUATIONS_FILE
+        try:
+            document = json.loads(path.read_text())
+        except FileNotFoundError:
+            return []
+        except (OSError, json.JSONDecodeError) as err:
+            raise RunDirectoryError(f"{path}: damaged ({err})") from None
+        evaluations = document.get("evaluations") if isinstance(document, dict) else None
+        if not isinstance(evaluations, list) or not all(isinstance(e, dict) and "after" in e for e in evaluations):
+            raise RunDirectoryError(f"{path}: damaged (expected {{'evaluations': [{{'after': ...}}, ...]}})")
+        return evaluations
+
+    def sub(self, name: str, config: Mapping[str, Any]) -> RunStore:
+        """A run directory inside this one (the blind baseline), created on first use."""
+        path = self.path / name
+        if (path / CONFIG_FILE).is_file():
+            store = RunStore.open(path)
+            if store.config != json.loads(json.dumps(jsonable(dict(config)), default=_json_default)):
+                raise RunDirectoryError(f"{path / CONFIG_FILE}: was made for another configuration")
+            return store
+        return RunStore.create(path, config)
 
     def write_learner(self, arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> Path:
         """The learner's state after the last update (``learner.npz``)."""
@@ -488,5 +520,6 @@ def _check_demonstration(source: str, arrays: Mapping[str, np.ndarray], dmp: Map
                               value=float(values[tuple(bad[0])]))
 
 
-__all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "Demonstration", "jsonable", "LEARNER_FILE", "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
+__all__ = ["CONFIG_FILE", "DEMONSTRATION_FORMAT", "EVALUATIONS_FILE", "Demonstration", "jsonable", "LEARNER_FILE",
+           "ROLLOUT_DIR", "SUMMARY_FILE", "RolloutRecord", "RunStore",
            "atomic_write_bytes", "atomic_write_json", "npz_bytes", "read_npz"]

@@ -42,6 +42,8 @@ import numpy as np
 DEFAULT_DEMO: Path = Path(__file__).resolve().parent / "demo.npz"
 #: Rollouts of a default learning run (Kober & Peters: success after ~75).
 DEFAULT_ROLLOUTS = 100
+#: ``wamctl learn ballcup`` evaluates the learner's mean after every this many rollouts.
+EVAL_EVERY = 5
 #: The learner of ``wamctl learn ballcup``.
 DEFAULT_LEARNER = "power"
 #: PoWER's exploration σ per joint [weight units], J1..J7 (see the module docstring).
@@ -83,5 +85,5 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["DEFAULT_DEMO", "DEFAULT_LEARNER", "DEFAULT_ROLLOUTS", "EXPLORATION_SIGMA", "POWER_HYPER",
+__all__ = ["DEFAULT_DEMO", "DEFAULT_LEARNER", "DEFAULT_ROLLOUTS", "EVAL_EVERY", "EXPLORATION_SIGMA", "POWER_HYPER",
            "TASK", "BallCupTask", "power_hyper"]

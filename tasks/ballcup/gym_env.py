@@ -72,6 +72,7 @@ class BallInCupDMPEnv(gym.Env):
         low = np.concatenate([robot.JOINT_LOWER, np.full(3, -BALL_BOX)])
         high = np.concatenate([robot.JOINT_UPPER, np.full(3, BALL_BOX)])
         self.observation_space = spaces.Box(low, high, dtype=np.float64)
+        self._low, self._high = low, high
         self._start_obs: np.ndarray | None = None
 
     def _context(self) -> np.ndarray:
@@ -79,12 +80,14 @@ class BallInCupDMPEnv(gym.Env):
             episode = self._episode
             episode.go_to_start()
             ball = episode.backend.ball_position()
+            if ball is None:   # pragma: no cover - the sim scene always has one
+                raise RuntimeError("the Ball-in-a-Cup scene reports no ball")
             self._start_obs = self._observe(episode.dmp.y0, ball)
         return self._start_obs.copy()
 
     def _observe(self, q: np.ndarray, ball: np.ndarray) -> np.ndarray:
         obs = np.concatenate([q, np.nan_to_num(np.asarray(ball, dtype=np.float64))])
-        return np.clip(obs, self.observation_space.low, self.observation_space.high)
+        return np.clip(obs, self._low, self._high)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
               ) -> tuple[np.ndarray, dict[str, Any]]:

@@ -9,13 +9,21 @@ JSON object on stdout::
      "methods": {"power": {"mean": […], "std": […], "median": […],
                            "final_mean", "final_std", "rollouts_to_95pct",
                            "rollouts_to_target", "runs_below_start",
-                           "hyper": {…}, "cpu_s", ["task_summary": {…}]}, …},
+                           "hyper": {…}, "cpu_s", ["success": {…}]}, …},
      "reference_returns": {…}, "is_reaching": true, "target": {…}, "runs": 20, "budget": N,
      "seed": 0, "workers": 2, "scheduler": null, "wall_s": …, "cpu_s": …, "png": "…"}
 
 ``mean``/``std``/``median`` are over runs at each entry of ``rollouts``, in the
-task's units (:meth:`tasks.EpisodicTask.noise_free_return`; for reaching tasks
-the return is −cost). ``rollouts_to_95pct`` is the first evaluation point at
+task's units (:meth:`tasks.EpisodicTask.score` of the evaluated mean; for
+reaching tasks the return is −cost). Each run is the loop of ``wamctl learn``
+(Kober's noise-free rollout 0 first; :mod:`wamctl.experiment`). For a task with
+a success criterion (ballcup, swingup) ``success`` holds, over the runs, the
+median and quartiles of the first success and of the consistent success of the
+mean (:mod:`wamctl.summary`; a run that never got there counts as ∞, and a
+quartile that falls there is null) and the share of runs whose mean succeeds
+after 100, 200 and N rollouts; the mean is then also evaluated every
+``eval_every`` rollouts (the task's). ``blind`` (σ-perturbations of θ0 with
+PoWER's σ, no updates) is the baseline every method must beat. ``rollouts_to_95pct`` is the first evaluation point at
 which the mean curve has made 95 % of its own improvement from θ0 to the end;
 ``rollouts_to_target`` the first at which it is 95 % of the way from θ0 to the
 best final mean of all methods (``target``). Both are judged in log cost for
@@ -49,6 +57,8 @@ from ..experiment import DEFAULT_N_EVAL, RunResult, make_specs, run_many, summar
 
 #: Methods of the paper's comparison, in its legend order.
 DEFAULT_METHODS = ("power", "enac", "vpg", "fdg", "rwr")
+#: Rollout counts at which the success of the mean is tabulated (and the budget).
+SUCCESS_AT = (100, 200)
 #: Rollouts omitted on the log-log plots of reaching tasks (the paper omits the first 20).
 LOGLOG_SKIP = 20
 
@@ -78,7 +88,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="reach, viapoint (Peters & Schaal 2008), swingup, kober1d, ballcup")
     parser.add_argument("--methods", type=_methods, default=list(DEFAULT_METHODS),
                         help=f"comma-separated learners (default {','.join(DEFAULT_METHODS)}; "
-                             "also pibb, cmaes)")
+                             "also pibb, cmaes and blind, the do-nothing baseline)")
     parser.add_argument("--runs", type=positive_int, default=20, help="learning runs per method (default 20)")
     parser.add_argument("--rollouts", type=positive_int, default=None,
                         help="rollouts per run (default: the task's budget)")
@@ -122,7 +132,10 @@ def run(args: argparse.Namespace) -> int:
     task = load_task(args.task)
     rollouts = args.rollouts or task.default_rollouts
     hyper = {m: task.default_hyper(m) for m in args.methods}
-    specs = make_specs(args.task, args.methods, hyper, args.runs, rollouts, args.seed, n_eval=args.eval_points)
+    has_success = task.name in SUCCESS_TASKS
+    specs = make_specs(args.task, args.methods, hyper, args.runs, rollouts, args.seed, n_eval=args.eval_points,
+                       eval_every=task.eval_every if has_success else 0)
+    success_at = tuple(sorted({n for n in SUCCESS_AT if n < rollouts} | {rollouts})) if has_success else ()
     console = Console(stderr=True)
     start = time.perf_counter()
     with ExitStack() as stack:
@@ -137,16 +150,22 @@ def run(args: argparse.Namespace) -> int:
         by_method[result.spec.method].append(result)
     report: dict[str, Any] = {
         "bench": "learning", "task": args.task, "rollouts": list(specs[0].eval_points),
-        "methods": {m: summarize_method(rs, log_cost=task.is_reaching) for m, rs in by_method.items()},
+        "methods": {m: summarize_method(rs, log_cost=task.is_reaching, success_at=success_at)
+                    for m, rs in by_method.items()},
         "reference_returns": task.reference_returns(), "is_reaching": task.is_reaching,
-        "runs": args.runs, "budget": rollouts, "seed": args.seed,
+        "runs": args.runs, "budget": rollouts, "seed": args.seed, "success_at": list(success_at),
+        "eval_every": task.eval_every if has_success else None,
         "workers": None if args.scheduler else args.workers, "scheduler": args.scheduler,
         "wall_s": round(wall, 3), "cpu_s": round(sum(r.cpu_s for r in results), 3), "png": None,
     }
     add_common_target(report)
     if args.plot:
         report["png"] = str(plot_curves(report, args.out / f"learning-{args.task}.png"))
+        if has_success:
+            report["success_png"] = str(plot_success(report, args.out / f"learning-{args.task}-success.png"))
     _print_table(console, report)
+    if has_success:
+        _print_success_table(console, report)
     json.dump(report, sys.stdout)
     sys.stdout.write("\n")
     return 0
@@ -188,6 +207,86 @@ def _print_table(console: Any, report: dict[str, Any]) -> None:
         table.add_row(name, f"{sign * m['mean'][0]:.5g}", f"{sign * m['final_mean']:.5g}",
                       f"{m['final_std']:.3g}", str(m["rollouts_to_95pct"]), str(m.get("rollouts_to_target")))
     console.print(table)
+
+
+#: Tasks with a success criterion: the success table and figure are reported for them.
+SUCCESS_TASKS = ("ballcup", "swingup")
+
+
+def _quartiles(stat: dict[str, Any]) -> str:
+    def show(v: Any) -> str:
+        return ">N" if v is None else f"{v:.0f}"
+    return f"{show(stat['median'])} [{show(stat['q25'])}, {show(stat['q75'])}]"
+
+
+def success_rows(report: dict[str, Any]) -> list[dict[str, Any]]:
+    """One row per method of the success table (also for the README)."""
+    rows = []
+    for name, m in report["methods"].items():
+        s = m.get("success")
+        if s is None:
+            continue
+        row = {"method": name, "first_success": _quartiles(s["first_success"]),
+               "first_reached": f"{s['first_success']['reached']}/{s['first_success']['runs']}",
+               "consistent_success": _quartiles(s["consistent_success"]),
+               "consistent_reached": f"{s['consistent_success']['reached']}/{s['consistent_success']['runs']}"}
+        for n, share in s["mean_success_at"].items():
+            row[f"mean_succeeds_at_{n}"] = f"{100 * share:.0f} %"
+        rows.append(row)
+    return rows
+
+
+def _print_success_table(console: Any, report: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    rows = success_rows(report)
+    if not rows:
+        return
+    table = Table(title=f"{report['task']}: success over {report['runs']} runs, median [quartiles] "
+                        f"of rollouts (>N: not within {report['budget']})", show_edge=False)
+    for key in rows[0]:
+        table.add_column(key.replace("_", " "), justify="left" if key == "method" else "right")
+    for row in rows:
+        table.add_row(*(str(v) for v in row.values()))
+    console.print(table)
+
+
+def plot_success(report: dict[str, Any], path: Path) -> Path:
+    """The share of runs that have had a first success / a consistent success of the mean,
+    against rollouts, per method (an empirical distribution over runs)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    budget = int(report["budget"])
+    x = np.arange(0, budget + 1)
+    fig, axes = plt.subplots(1, 2, figsize=(9.6, 3.8), dpi=120, sharey=True)
+    for key, ax, title in (("first_success", axes[0], "first success (any rollout)"),
+                           ("consistent_success", axes[1], "consistent success of the mean (9 of 10)")):
+        for name, m in report["methods"].items():
+            s = m.get("success")
+            if s is None:
+                continue
+            values = [np.inf if v is None else v for v in s[key]["per_run"]]
+            share = [np.mean([v <= n for v in values]) for n in x]
+            ax.step(x, share, where="post", label=name if name == "blind" else name.upper(), lw=1.6,
+                    color="0.35" if name == "blind" else None, ls="--" if name == "blind" else "-")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel("rollouts")
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel(f"share of {report['runs']} runs")
+    axes[0].set_ylim(-0.02, 1.02)
+    axes[1].legend(fontsize=8, loc="upper left")
+    fig.suptitle(f"{report['task']}: when the runs succeed", fontsize=11)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    tmp.replace(path)
+    return path
 
 
 def plot_curves(report: dict[str, Any], path: Path) -> Path:

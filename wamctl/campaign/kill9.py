@@ -1,4 +1,9 @@
-"""Data safety of ``wamctl learn ballcup``: kill -9, a full disk, a damaged record.
+"""Data safety of ``wamctl learn``: kill -9, a full disk, a damaged record.
+
+Every check runs ``wamctl learn TASK [--method M]`` in a subprocess; by
+default ``ballcup`` with PoWER (its blind baseline included), and
+:func:`run` takes any task and learner (``reach`` with ``enac`` is in the
+tests), since every task learns through the same episode stack.
 
 kill -9 (:func:`run`)
     One uninterrupted run of ``R`` rollouts is the reference. Then, per
@@ -11,8 +16,9 @@ kill -9 (:func:`run`)
     * every record that existed at the kill is still there, byte-identical;
     * the resumed run ends with exactly ``R`` records, no temporary files
       and a ``summary.json`` of ``R`` rollouts;
-    * its returns equal the reference's, rollout for rollout (the strongest
-      check: the resumed learner made the same decisions).
+    * its returns (and its blind baseline's) equal the reference's, rollout
+      for rollout (the strongest check: the resumed learner made the same
+      decisions).
 
     A kill that lands before ``config.json`` exists leaves nothing to resume;
     the trial then checks that no run directory exists at all (not even an
@@ -30,7 +36,8 @@ disk full (:func:`disk_full`, :func:`disk_full_tmpfs`)
     (disk freed) completes with the records written before unchanged.
 
 a fault mid-rollout (:func:`fault_during_learning`)
-    In a subprocess, the controller of rollout 2's movement is wrapped to
+    In a subprocess, the controller of rollout 2's movement (counting rollout
+    0's as the first; no evaluation runs a movement before it) is wrapped to
     command NaN at tick 100 (:class:`~wamctl.campaign.inject.NonFinite`). The
     loop stops the arm; the run must go on (a failed rollout is recorded,
     with zero reward, and never used as data) and its record must carry the
@@ -65,7 +72,8 @@ import numpy as np
 ROLLOUTS = 5
 #: The fsync call from which the disk is "full": config.json takes 3 (file,
 #: directory, parent), each rollout about 6 (record, summary, learner state
-#: and their directories), so this lands in rollout 3.
+#: and their directories; rollout 0 also the first evaluation), so this lands
+#: in rollout 1.
 DISK_FULL_AT_FSYNC = 16
 #: Per-command timeout [s].
 COMMAND_TIMEOUT = 300.0
@@ -121,8 +129,8 @@ def _env(root: Path, **faults: str) -> dict[str, str]:
     env = dict(os.environ)
     env["WAMCTL_CAMPAIGN_SOCKETS"] = str(root / SOCKET_LOG)
     env.update(faults)
-    root = str(Path(__file__).resolve().parents[2])   # this checkout, importable as-is
-    env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
+    checkout = str(Path(__file__).resolve().parents[2])   # this checkout, importable as-is
+    env["PYTHONPATH"] = os.pathsep.join([checkout, *filter(None, [env.get("PYTHONPATH")])])
     env.setdefault("MUJOCO_GL", "egl")
     return env
 
@@ -158,7 +166,7 @@ def install_faults() -> None:
 
         calls, fail_from, real_fsync = [0], int(enospc), os.fsync
 
-        def fsync(fd: int) -> None:
+        def fsync(fd: Any) -> None:
             calls[0] += 1
             if calls[0] >= fail_from:
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -171,7 +179,7 @@ def install_faults() -> None:
         from .inject import NonFinite
 
         rollout, tick = (int(x) for x in nan.split(":"))
-        real_run, movements = ControlLoop.run, [0]
+        real_run, movements = ControlLoop.run, [-1]   # rollout 0's movement is number 0
 
         def run(self: Any, controller: Any, n_ticks: int, *, on_tick: Any = None,
                 log: Any = None) -> Any:
@@ -184,9 +192,12 @@ def install_faults() -> None:
         ControlLoop.run = run  # type: ignore[method-assign]
 
 
-def learn_command(run_dir: Path, rollouts: int, seed: int, resume: bool = False) -> list[str]:
-    base = [sys.executable, "-c", _RUNNER, "learn", "ballcup", "--rollouts", str(rollouts)]
-    return base + (["--resume", str(run_dir)] if resume else ["--seed", str(seed), "--run-dir", str(run_dir)])
+def learn_command(run_dir: Path, rollouts: int, seed: int, resume: bool = False, task: str = "ballcup",
+                  method: str | None = None) -> list[str]:
+    base = [sys.executable, "-c", _RUNNER, "learn", task, "--rollouts", str(rollouts)]
+    if resume:
+        return base + ["--resume", str(run_dir)]
+    return base + ["--seed", str(seed), "--run-dir", str(run_dir)] + ([] if method is None else ["--method", method])
 
 
 def _run(cmd: list[str], cwd: Path, **faults: str) -> subprocess.CompletedProcess:
@@ -208,21 +219,24 @@ def temporary_files(run_dir: Path) -> list[str]:
 
 
 def summary_returns(run_dir: Path) -> list[float] | None:
+    """The returns of the run's rollouts, then of its blind baseline's draws."""
     try:
-        return list(json.loads((run_dir / "summary.json").read_text())["returns"])
+        summary = json.loads((run_dir / "summary.json").read_text())
+        return list(summary["returns"]) + list((summary.get("blind") or {}).get("returns", []))
     except (OSError, ValueError, KeyError):
         return None
 
 
-def _reference(root: Path, rollouts: int, seed: int) -> tuple[list[float], float]:
+def _reference(root: Path, rollouts: int, seed: int, task: str = "ballcup",
+               method: str | None = None) -> tuple[list[float], float]:
     run_dir = root / "reference"
     start = time.monotonic()
-    done = _run(learn_command(run_dir, rollouts, seed), root)
+    done = _run(learn_command(run_dir, rollouts, seed, task=task, method=method), root)
     seconds = time.monotonic() - start
     if done.returncode != 0:
         raise RuntimeError(f"the reference run failed ({done.returncode}): {done.stderr[-2000:]}")
     returns = summary_returns(run_dir)
-    if returns is None or len(returns) != rollouts:
+    if returns is None or len(returns) < rollouts + 1:
         raise RuntimeError(f"the reference run has no summary of {rollouts} rollouts")
     return returns, seconds
 
@@ -241,13 +255,13 @@ def _record_count(run_dir: Path) -> int:
 
 
 def _trial(root: Path, index: int, kill_in: int, delay: float, rollouts: int, seed: int,
-           reference: list[float]) -> Trial:
+           reference: list[float], task: str = "ballcup", method: str | None = None) -> Trial:
     """Kill -9 the run ``delay`` seconds after its ``kill_in``-th record appeared
     (``kill_in = 0``: after start), i.e. somewhere inside rollout ``kill_in + 1``."""
     run_dir = root / f"trial-{index:02d}"
     started = time.monotonic()
-    proc = subprocess.Popen(learn_command(run_dir, rollouts, seed), cwd=root, env=_env(root),
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(learn_command(run_dir, rollouts, seed, task=task, method=method), cwd=root,
+                            env=_env(root), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     while (kill_in > 0 and _record_count(run_dir) < kill_in and proc.poll() is None
            and time.monotonic() - started < COMMAND_TIMEOUT):
         time.sleep(0.002)
@@ -260,19 +274,19 @@ def _trial(root: Path, index: int, kill_in: int, delay: float, rollouts: int, se
     has_config = (run_dir / "config.json").is_file()
     problems: list[str] = []
     if has_config:
-        done = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
+        done = _run(learn_command(run_dir, rollouts, seed, resume=True, task=task), root)
     else:   # killed before the run existed: nothing may be there, not even a skeleton
         if run_dir.exists():
             problems.append(f"a run directory without config.json: "
                             f"{sorted(str(p.relative_to(run_dir)) for p in run_dir.rglob('*'))}")
-        done = _run(learn_command(run_dir, rollouts, seed), root)
+        done = _run(learn_command(run_dir, rollouts, seed, task=task, method=method), root)
     after = record_hashes(run_dir)
     lost = sum(1 for name in before if name not in after)
     changed = sum(1 for name, digest in before.items() if name in after and after[name] != digest)
     if done.returncode != 0:
         problems.append(f"resume exited {done.returncode}: {done.stderr.strip()[-500:]}")
-    if len(after) != rollouts:
-        problems.append(f"{len(after)} records after resume, {rollouts} expected")
+    if len(after) != rollouts + 1:
+        problems.append(f"{len(after)} records after resume, {rollouts + 1} expected (rollout 0 … {rollouts})")
     leftovers = temporary_files(run_dir)
     if leftovers:
         problems.append(f"temporary files left: {leftovers}")
@@ -285,27 +299,34 @@ def _trial(root: Path, index: int, kill_in: int, delay: float, rollouts: int, se
 
 
 def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
-        workdir: str | os.PathLike[str] | None = None) -> Kill9Report:
-    """The kill -9 trials, the disk-full and the damaged-record checks."""
+        workdir: str | os.PathLike[str] | None = None, task: str = "ballcup",
+        method: str | None = None) -> Kill9Report:
+    """The kill -9 trials, the disk-full and the damaged-record checks.
+
+    ``task``/``method``: what ``wamctl learn`` learns in the kill -9 trials and the
+    damaged-record check (the disk-full and mid-rollout-fault checks always learn
+    ballcup: they need its records and its control loop).
+    """
     reason = learn_available()
     if reason is not None:
         return Kill9Report(skipped=reason)
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory(prefix="wamctl-kill9-", dir=workdir) as tmp:
         root = Path(tmp)
-        reference, seconds = _reference(root, rollouts, seed)
+        reference, seconds = _reference(root, rollouts, seed, task, method)
         report = Kill9Report(reference_seconds=round(seconds, 2), rollouts_per_trial=rollouts)
         # Kill moments spread over the whole run: wait for a random number of
         # completed records (0 = still starting up), then up to one rollout's
         # time more, so kills land in start-up, mid-rollout and mid-write alike.
         per_rollout = _seconds_per_rollout(root / "reference", seconds / rollouts)
         results = [_trial(root, i, int(rng.integers(0, rollouts)),
-                          float(rng.uniform(0.0, per_rollout)), rollouts, seed, reference)
+                          float(rng.uniform(0.0, per_rollout)), rollouts, seed, reference, task, method)
                    for i in range(trials)]
-        report.disk_full = disk_full(root, rollouts, seed)
-        report.disk_full_tmpfs = disk_full_tmpfs(root, seed)
-        report.fault_during_learning = fault_during_learning(root, seed)
-        report.damaged_record = damaged_record(root / "reference", root)
+        if task == "ballcup":
+            report.disk_full = disk_full(root, rollouts, seed)
+            report.disk_full_tmpfs = disk_full_tmpfs(root, seed)
+            report.fault_during_learning = fault_during_learning(root, seed)
+        report.damaged_record = damaged_record(root / "reference", root, task)
         from .network import read_sink
 
         report.network_uses = [list(use) for use in read_sink(str(root / SOCKET_LOG))]
@@ -314,11 +335,11 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
     report.records_changed = sum(t.changed for t in results)
     report.resumed_equal_uninterrupted = sum(t.returns_equal_reference for t in results)
     report.details = [asdict(t) for t in results]
+    data_checks = task != "ballcup" or (bool(report.disk_full and report.disk_full["ok"])
+                                        and (report.disk_full_tmpfs or {}).get("ok") is not False
+                                        and bool(report.fault_during_learning and report.fault_during_learning["ok"]))
     report.ok = (report.rollouts_lost == 0 and report.records_changed == 0
-                 and all(not t.problems for t in results)
-                 and bool(report.disk_full and report.disk_full["ok"])
-                 and report.disk_full_tmpfs["ok"] is not False
-                 and bool(report.fault_during_learning and report.fault_during_learning["ok"])
+                 and all(not t.problems for t in results) and data_checks
                  and bool(report.damaged_record and report.damaged_record["ok"]))
     return report
 
@@ -352,7 +373,7 @@ def disk_full(root: Path, rollouts: int, seed: int, fail_from: int = DISK_FULL_A
         again = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
         resumed = again.returncode
         after = record_hashes(run_dir)
-        if again.returncode != 0 or len(after) != rollouts:
+        if again.returncode != 0 or len(after) != rollouts + 1:
             problems.append(f"resume after freeing the disk: exit {again.returncode}, "
                             f"{len(after)} records")
         if any(after.get(name) != digest for name, digest in before.items()):
@@ -400,7 +421,7 @@ def disk_full_tmpfs(root: Path, seed: int, rollouts: int = 6) -> dict[str, Any]:
         subprocess.run(["mount", "-o", "remount,size=64m", str(mount_point)], check=True)
         again = _run(learn_command(run_dir, rollouts, seed, resume=True), root)
         after = record_hashes(run_dir)
-        if again.returncode != 0 or len(after) != rollouts:
+        if again.returncode != 0 or len(after) != rollouts + 1:
             problems.append(f"resume on the enlarged disk: exit {again.returncode}, {len(after)} records")
         if any(after.get(name) != digest for name, digest in before.items()):
             problems.append("a record written before the disk filled changed")
@@ -419,8 +440,8 @@ def fault_during_learning(root: Path, seed: int, rollouts: int = 3) -> dict[str,
     if done.returncode != 0:
         problems.append(f"exit {done.returncode}: {done.stderr.strip()[-300:]}")
     records = record_hashes(run_dir)
-    if len(records) != rollouts:
-        problems.append(f"{len(records)} records, {rollouts} expected")
+    if len(records) != rollouts + 1:
+        problems.append(f"{len(records)} records, {rollouts + 1} expected")
     fault: dict[str, Any] = {}
     try:
         with np.load(run_dir / "rollouts" / f"{FAULTY_ROLLOUT:05d}.npz", allow_pickle=False) as rec:
@@ -451,15 +472,15 @@ def fault_during_learning(root: Path, seed: int, rollouts: int = 3) -> dict[str,
             "ok": not problems, "problems": problems}
 
 
-def damaged_record(run_dir: Path, root: Path) -> dict[str, Any]:
+def damaged_record(run_dir: Path, root: Path, task: str = "ballcup") -> dict[str, Any]:
     """Flip a byte in the middle of record 2 of a finished run, then ``--resume`` it."""
     victim = run_dir / "rollouts" / "00002.npz"
     data = bytearray(victim.read_bytes())
     data[len(data) // 2] ^= 0xFF
     victim.write_bytes(bytes(data))
     snapshot = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
-    rollouts = len(record_hashes(run_dir)) + 1
-    done = _run(learn_command(run_dir, rollouts, 0, resume=True), root)
+    rollouts = len(record_hashes(run_dir))   # one more than it has (rollout 0 is a record too)
+    done = _run(learn_command(run_dir, rollouts, 0, resume=True, task=task), root)
     after = {p: p.read_bytes() for p in sorted(run_dir.rglob("*")) if p.is_file()}
     message = done.stderr.strip().splitlines()[-1] if done.stderr.strip() else ""
     problems = []

@@ -1,18 +1,26 @@
-"""``wamctl learn ballcup``: imitation, then PoWER, until the ball goes into the cup.
+"""``wamctl learn TASK``: a learner improves a policy, every rollout stored, until the budget is spent.
 
-Starts from a demonstration (default: the built-in one, whose imitation misses
-the cup by about 6 cm), runs PoWER (Kober & Peters 2008) over the 7 × 31 DMP
-weights, one rollout at a time: start pose with the ball at rest, the DMP
-through the control loop (tracking with inverse-dynamics feed-forward,
-safety limits on), the final pose held while the ball flies on, the reward
-of the ball passing the rim, the rollout stored, then the update.
+For ``ballcup``: from a demonstration (default: the built-in one, whose
+imitation misses the cup by several centimetres), PoWER (Kober & Peters 2008)
+explores the 7 × 31 DMP weights, one rollout at a time on the chosen backend:
+start pose with the ball at rest, the DMP through the control loop (tracking
+with inverse-dynamics feed-forward, safety limits on), the final pose held
+while the ball flies on, the reward of the ball passing the rim, the rollout
+stored, then the update. The closed-form benchmark tasks (``reach``,
+``viapoint``, ``swingup``, ``kober1d``) learn the same way, with any learner
+(``--method``).
 
-The run directory (``--run-dir``, default ``runs/ballcup-<date>-<time>``)
-holds ``config.json``, ``rollouts/00001.npz`` ..., ``summary.json``,
-``learner.npz`` and at the end ``returns.png`` (return per rollout). A run
-stopped in any way (Ctrl-C, kill -9, a power cut) continues with ``--resume
-DIR``: the learner is rebuilt from the stored rollouts and nothing completed
-is lost or changed.
+Every run follows Kober's loop: rollout 0 runs the initial parameters without
+exploration and joins the learner's memory; the learner's mean is evaluated
+after every ``--eval-every`` rollouts; then, for tasks with a success criterion,
+the blind baseline (``--blind`` σ-perturbations of θ0, no learning) runs for
+comparison. The run directory (``--run-dir``, default
+``runs/TASK-<date>-<time>``) holds ``config.json``, ``rollouts/00000.npz`` …,
+``evaluations.json``, ``summary.json`` (first success, consistent success of the
+mean, the blind baseline's first success), ``learner.npz``, ``blind/`` and at
+the end ``returns.png``. A run stopped in any way (Ctrl-C, kill -9, a power cut)
+continues with ``--resume DIR``: the learner is rebuilt from the stored rollouts
+and nothing completed is lost or changed.
 """
 from __future__ import annotations
 
@@ -24,16 +32,20 @@ from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..backend import create_backend
 from ..errors import ConfigError, RunDirectoryError
-from .common import add_backend_arguments, backend_options, positive_float, positive_int
+from .common import add_backend_arguments, backend_options, non_negative_float, positive_int
 
 #: Version tag of ``config.json``.
-RUN_FORMAT = "wamctl.run/1"
-#: Learning tasks this command knows (robot tasks with an episode runner).
-LEARN_TASKS = ("ballcup",)
+RUN_FORMAT = "wamctl.run/2"
 #: Where new run directories go when --run-dir is not given.
 RUNS_DIR = Path("runs")
+#: The blind baseline's run directory inside a run.
+BLIND_DIR = "blind"
+#: Noisy starts per evaluation of the mean when the world is noisy.
+DEFAULT_NOISY_STARTS = 3
+#: Options that shape a run; with --resume they come from its config.json.
+RUN_OPTIONS = ("method", "seed", "run_dir", "demo", "sigma", "hold", "attempts", "world_noise", "eval_every",
+               "blind")
 
 
 def _sigma(text: str) -> list[float]:
@@ -47,39 +59,56 @@ def _sigma(text: str) -> list[float]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from wamctl.learners import LEARNERS
+    from wamctl.tasks import TASKS
+
     parser = subparsers.add_parser(
-        "learn", help="improve an imitated motion with PoWER (Ball-in-a-Cup)",
+        "learn", help="improve a policy with PoWER (or another learner), every rollout stored",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("task", choices=LEARN_TASKS, help="the skill to learn")
+    parser.add_argument("task", choices=sorted(TASKS), help="the skill to learn")
+    parser.add_argument("--method", choices=sorted(LEARNERS), default=None,
+                        help="the learner (default power; blind: perturb θ0, never learn)")
     add_backend_arguments(parser)
     parser.add_argument("--rollouts", type=positive_int, default=None,
-                        help="rollouts in total, counting resumed ones (default 100)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the exploration (default 0)")
+                        help="learning rollouts in total after rollout 0, counting resumed ones "
+                             "(default: the task's, 100 for ballcup)")
+    parser.add_argument("--seed", type=int, default=None, help="seed of the exploration and the world (default 0)")
     parser.add_argument("--run-dir", type=Path, default=None,
-                        help="new run directory (default runs/ballcup-<date>-<time>)")
+                        help="new run directory (default runs/TASK-<date>-<time>)")
     parser.add_argument("--resume", type=Path, default=None, metavar="DIR",
                         help="continue the run in DIR (its config.json decides everything but "
                              "--rollouts and --view)")
-    parser.add_argument("--demo", type=Path, default=None,
-                        help="demonstration from `wamctl teach` (default: the built-in one)")
-    parser.add_argument("--sigma", type=_sigma, default=None,
-                        help="PoWER exploration std per joint in DMP-weight units, one value or "
-                             "7 comma-separated (default: the task's, see wamctl.tasks.ballcup)")
-    parser.add_argument("--hold", type=positive_float, default=1.0,
-                        help="seconds the final pose is held while the ball flies on (default 1)")
-    parser.add_argument("--attempts", type=positive_int, default=3,
-                        help="tries per rollout when faults that are not the motion's stop it (a "
-                             "stall, missed replies, Shift-idle; on the WAM each waits for "
-                             "Shift+Activate); then the run stops and can be resumed (default 3)")
-    parser.add_argument("--view", action="store_true",
-                        help="sim only: watch in MuJoCo's viewer (needs a display)")
+    parser.add_argument("--eval-every", type=positive_int, default=None, metavar="K",
+                        help="evaluate the learner's mean after every K rollouts (default: the task's, 5 for ballcup)")
+    parser.add_argument("--blind", type=int, default=None, metavar="N",
+                        help="draws of the blind baseline after learning (default: as many as rollouts "
+                             "for tasks with a success criterion in simulation, none on the arm; 0: none)")
+    group = parser.add_argument_group("ballcup")
+    group.add_argument("--demo", type=Path, default=None,
+                       help="demonstration from `wamctl teach` (default: the built-in one)")
+    group.add_argument("--sigma", type=_sigma, default=None,
+                       help="exploration std per joint in DMP-weight units, one value or 7 comma-separated "
+                            "(PoWER and blind; default: the task's, see wamctl.tasks.ballcup)")
+    group.add_argument("--hold", type=non_negative_float, default=None,
+                       help="seconds the final pose is held while the ball flies on (default 1)")
+    group.add_argument("--attempts", type=positive_int, default=None,
+                       help="tries per rollout when faults that are not the motion's stop it (a "
+                            "stall, missed replies, Shift-idle; on the WAM each waits for "
+                            "Shift+Activate); then the run stops and can be resumed (default 3)")
+    group.add_argument("--world-noise", choices=("off", "lab"), default=None,
+                       help="sim only: a noisy lab (start jitter, a swaying ball, tracking noise), "
+                            "seeded per rollout (default off: an exact world)")
+    group.add_argument("--view", action="store_true",
+                       help="sim only: watch in MuJoCo's viewer (needs a display)")
     parser.set_defaults(func=run)
 
 
 # -- configuration ----------------------------------------------------------------------
-def new_config(args: argparse.Namespace) -> dict[str, Any]:
-    """``config.json`` of a new run from the command line."""
-    from wamctl.tasks.ballcup import DEFAULT_DEMO, DEFAULT_LEARNER, DEFAULT_ROLLOUTS, EXPLORATION_SIGMA, POWER_HYPER
+def _ballcup_options(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """``task_options`` and the demonstration's provenance for a new ballcup run."""
+    from wamctl.tasks.ballcup import DEFAULT_DEMO
+    from wamctl.tasks.ballcup.task import BallCupTask
+    from wamctl.tasks.ballcup.world import WorldNoise
 
     from ..store import Demonstration
 
@@ -89,19 +118,84 @@ def new_config(args: argparse.Namespace) -> dict[str, Any]:
         raise ConfigError(f"the demonstration's DMP step is {demo.dmp['dt']} s but the control period "
                           f"is {args.period} s; teach again at this period", source=str(demo_path),
                           field="--period", value=args.period)
-    options = backend_options(args)
-    return {
-        "format": RUN_FORMAT, "task": args.task, "wamctl": __version__,
+    episode: dict[str, Any] = {}
+    if args.hold is not None:
+        episode["hold"] = args.hold
+    if args.attempts is not None:
+        episode["attempts"] = args.attempts
+    noise = WorldNoise.profile(args.world_noise or "off")
+    if noise is not None and args.backend != "sim":
+        raise ConfigError("world noise is simulated; on the real arm the world is noisy by itself",
+                          field="--world-noise", value=args.world_noise)
+    task = BallCupTask(dmp=demo.dmp, scene=demo.meta.get("scene") or {}, episode=episode,
+                       world_noise=None if noise is None else noise.to_dict())
+    return task.options(), {"path": str(demo_path), "meta": demo.meta}
+
+
+def new_config(args: argparse.Namespace) -> dict[str, Any]:
+    """``config.json`` of a new run from the command line (checked; nothing is written)."""
+    from wamctl.learners import make_learner
+    from wamctl.tasks import load_task
+
+    ballcup = args.task == "ballcup"
+    for name in ("demo", "sigma", "hold", "attempts", "world_noise"):
+        if not ballcup and getattr(args, name) is not None:
+            raise ConfigError("is a Ball-in-a-Cup option", field=f"--{name.replace('_', '-')}", value=args.task)
+    if args.view and not ballcup:
+        raise ConfigError("the viewer shows the Ball-in-a-Cup simulation", field="--view", value=args.task)
+    demo_meta = None
+    if ballcup:
+        task_options, demo_meta = _ballcup_options(args)
+    else:
+        if args.backend != "sim":
+            raise ConfigError(f"task {args.task!r} is computed in closed form; it runs on no robot",
+                              field="--backend", value=args.backend)
+        task_options = {}
+    task = load_task(args.task, **task_options)
+    method = args.method or task.default_method
+    hyper = task.default_hyper(method)
+    if args.sigma is not None:
+        if method not in ("power", "blind"):
+            raise ConfigError("sets PoWER's (and blind sampling's) exploration; "
+                              f"{method} explores otherwise (tasks/tuning.json)", field="--sigma", value=method)
+        from wamctl.tasks.ballcup import power_hyper
+
+        hyper = dict(hyper, sigma=power_hyper(task.structure().n_basis, tuple(args.sigma))["sigma"])
+    try:  # a learner that cannot be made from this is bad input, before anything runs
+        make_learner(method, task.initial_params(), structure=task.structure(), seed=0, **hyper)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"the learner cannot be built: {err}", field="--method", value=method) from None
+    world_noise = bool(task_options.get("world_noise"))
+    has_success = task.name in ("ballcup", "swingup")
+    rollouts = args.rollouts or task.default_rollouts
+    # the baseline in simulation by default; on the real arm every draw is a real trial
+    blind = args.blind if args.blind is not None else (rollouts if has_success and args.backend == "sim" else 0)
+    if blind < 0:
+        raise ConfigError("must be >= 0", field="--blind", value=blind)
+    backend = None
+    if task.needs_backend:
+        options = backend_options(args)
+        if args.backend == "sim":
+            options.update(task.backend_options(), period=args.period,
+                           realtime=bool(getattr(args, "realtime", False)))
+        backend = {"name": args.backend, **options}
+    config = {
+        "format": RUN_FORMAT, "task": args.task, "method": method, "wamctl": __version__,
         "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
-        "seed": args.seed, "rollouts": args.rollouts or DEFAULT_ROLLOUTS,
-        "learner": DEFAULT_LEARNER,
-        "hyper": {"sigma_per_joint": list(args.sigma or EXPLORATION_SIGMA), **POWER_HYPER},
-        "backend": {"name": args.backend, **options},
-        "episode": {"hold": args.hold, "attempts": args.attempts},
-        "scene": demo.meta.get("scene"),
-        "demo": {"path": str(demo_path), "meta": demo.meta},
-        "dmp": demo.dmp,
+        "seed": 0 if args.seed is None else args.seed, "rollouts": rollouts, "hyper": hyper,
+        "evaluation": {"every": args.eval_every or task.eval_every, "at": [],
+                       "noisy": DEFAULT_NOISY_STARTS if world_noise else 0},
+        "world_noise": world_noise, "blind": blind, "backend": backend, "task_options": task_options,
     }
+    if demo_meta is not None:
+        config["demo"] = demo_meta
+    return json.loads(json.dumps(config, default=_json_default))
+
+
+def _json_default(value: Any) -> Any:
+    from ..store import jsonable
+
+    return jsonable(value)
 
 
 def _field(config: dict[str, Any], source: str, name: str) -> Any:
@@ -111,100 +205,181 @@ def _field(config: dict[str, Any], source: str, name: str) -> Any:
         raise RunDirectoryError(f"{source}: field {name!r} is missing") from None
 
 
-def build(config: dict[str, Any], source: str = "config.json", view: bool = False) -> tuple[Any, Any, Any]:
-    """Backend, episode runner and learner described by a run's ``config.json``.
+def build(config: dict[str, Any], source: str = "config.json", view: bool = False,
+          notify: Any = None) -> tuple[Any, Any, Any]:
+    """Backend (or None), episode runner and learner described by a run's ``config.json``.
 
     Raises
     ------
     RunDirectoryError
         A field is missing or malformed (named in the message).
     """
-    from wamctl.tasks.ballcup import power_hyper
-    from wamctl.tasks.ballcup.episode import BallCupEpisode, EpisodeSettings
-    from wamctl.tasks.ballcup.scene import BallCupConfig, build_spec
+    from wamctl.learners import make_learner
+    from wamctl.tasks import load_task, make_runner
 
-    from ..dmp import DMP
-    from ..learners import make_learner
+    from ..backend import create_backend
 
     if _field(config, source, "format") != RUN_FORMAT:
-        raise RunDirectoryError(f"{source}: field 'format' is {config.get('format')!r}, expected {RUN_FORMAT!r}")
-    if _field(config, source, "task") not in LEARN_TASKS:
-        raise RunDirectoryError(f"{source}: field 'task' is {config['task']!r}; known: {', '.join(LEARN_TASKS)}")
+        raise RunDirectoryError(f"{source}: field 'format' is {config.get('format')!r}, expected {RUN_FORMAT!r} "
+                                f"(a run of an older wamctl: continue it with that version)")
     try:
-        dmp = DMP.from_dict(_field(config, source, "dmp"))
-        hyper = dict(_field(config, source, "hyper"))
-        sigma = hyper.pop("sigma_per_joint")
-        hyper.update({k: v for k, v in power_hyper(dmp.n_basis, sigma).items() if k == "sigma"})
-        scene = BallCupConfig.from_dict(config["scene"]) if config.get("scene") else BallCupConfig()
-        settings = EpisodeSettings(**dict(_field(config, source, "episode")))
-        backend_spec = dict(_field(config, source, "backend"))
-        name = backend_spec.pop("name")
+        task = load_task(_field(config, source, "task"), **dict(_field(config, source, "task_options")))
+        learner = make_learner(_field(config, source, "method"), task.initial_params(), structure=task.structure(),
+                               seed=_field(config, source, "seed"), **dict(_field(config, source, "hyper")))
+        backend_spec = config.get("backend")
+        backend_spec = None if backend_spec is None else dict(backend_spec)
+    except ConfigError as err:
+        raise RunDirectoryError(f"{source}: {err}") from None
     except (TypeError, ValueError, KeyError) as err:
         raise RunDirectoryError(f"{source}: malformed ({type(err).__name__}: {err})") from None
-    if name == "sim":
-        backend_spec["scene"] = build_spec(scene)
-    if view and name != "sim":
+    if view and (backend_spec is None or backend_spec.get("name") != "sim"):
         raise ConfigError("the viewer shows the simulation only", field="--view", value=True)
-    learner = make_learner(_field(config, source, "learner"), dmp.get_params(), structure=dmp.structure(),
-                           seed=_field(config, source, "seed"), **hyper)
-    backend = create_backend(name, **backend_spec)
+    if backend_spec is None:
+        return None, make_runner(None, config, notify), learner
+    backend = create_backend(backend_spec.pop("name"), **backend_spec)
     backend.open()
     try:
         if view:
-            backend.open_viewer()
-        runner = BallCupEpisode(backend, dmp, scene, settings)
+            sim: Any = backend   # the sim backend (checked above) has a viewer
+            sim.open_viewer()
+        runner = make_runner(backend, config, notify)
     except BaseException:
         backend.close()
         raise
     return backend, runner, learner
 
 
+def _resume_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """The stored run and its configuration, after checking that the command line asks nothing else."""
+    from ..store import RunStore
+
+    given = [name for name in RUN_OPTIONS if getattr(args, name, None) is not None]
+    if given:
+        flags = ", ".join(f"--{n.replace('_', '-')}" for n in given)
+        raise ConfigError(f"--resume continues a run as its config.json says; do not combine it with {flags}",
+                          field="--resume", value=str(args.resume))
+    store = RunStore.open(args.resume)
+    config = dict(store.config)
+    source = str(store.path / "config.json")
+    if config.get("task") != args.task:
+        raise ConfigError(f"the run in {store.path} learns {config.get('task')!r}, not {args.task!r}",
+                          field="task", value=args.task)
+    done = max(0, len(store.record_indices()) - 1)
+    if args.rollouts is not None:
+        if args.rollouts < done:
+            raise ConfigError(f"the run has {done} learning rollouts already; --rollouts {args.rollouts} would "
+                              f"drop some (give at least {done})", field="--rollouts", value=args.rollouts)
+        if config.get("blind") == config.get("rollouts"):   # the baseline kept pace with the budget
+            config["blind"] = args.rollouts
+        config["rollouts"] = args.rollouts
+    _field(config, source, "rollouts")
+    return store, config
+
+
 # -- the command ---------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
-    from ..episodes import PLOT_FILE, EpisodeManager, RichProgress, plot_returns
+    from ..episodes import PLOT_FILE, EpisodeManager, EvaluationPlan, run_blind
+    from ..report import RichProgress, plot_run
     from ..store import RunStore
 
     if args.resume is not None:
-        if args.run_dir is not None or args.demo is not None or args.sigma is not None:
-            raise ConfigError("--resume continues a run as configured; do not combine it with "
-                              "--run-dir, --demo or --sigma", field="--resume", value=str(args.resume))
-        store = RunStore.open(args.resume)
-        config = store.config
-        if args.rollouts is not None:
-            config["rollouts"] = args.rollouts
+        store, config = _resume_config(args)
         source = str(store.path / "config.json")
+        run_dir = store.path
     else:
         config = new_config(args)
-        run_dir = args.run_dir or RUNS_DIR / f"ballcup-{_dt.datetime.now():%Y%m%d-%H%M%S}"
+        run_dir = args.run_dir or RUNS_DIR / f"{args.task}-{_dt.datetime.now():%Y%m%d-%H%M%S}"
         if run_dir.exists() and (not run_dir.is_dir() or any(run_dir.iterdir())):
             raise RunDirectoryError(f"{run_dir}: already exists and is not empty; pass it to --resume "
                                     f"to continue that run, or choose another --run-dir")
         source = "the command line"
     total = int(_field(config, source, "rollouts"))
+    messages: list[str] = []
+    progress_ref: list[RichProgress] = []
+
+    def notify(message: str) -> None:
+        (progress_ref[0].notify if progress_ref else messages.append)(message)
+
     # everything is checked and the robot is up before the run directory appears
-    backend, runner, learner = build(config, source, view=args.view)
-    with backend:
+    backend, runner, learner = build(config, source, view=args.view, notify=notify)
+    try:
+        try:
+            plan = EvaluationPlan.from_dict(dict(_field(config, source, "evaluation")))
+        except (TypeError, ValueError) as err:
+            raise RunDirectoryError(f"{source}: field 'evaluation' is malformed ({err})") from None
         if args.resume is None:
             store = RunStore.create(run_dir, config)
-        manager = EpisodeManager(runner, learner, store, seed=config.get("seed"))
+        seed = config.get("seed")
+        world_noise = bool(config.get("world_noise"))
+        manager = EpisodeManager(runner, learner, store, seed=seed, plan=plan, world_noise=world_noise)
         done = manager.resume() if args.resume is not None else 0
-        progress = RichProgress(total, done, description=f"ballcup seed {config.get('seed')}")
+        n_blind = int(config.get("blind") or 0)
+        progress = RichProgress(total, done, description=f"{config['task']} {config['method']} seed {seed}",
+                                blind=n_blind)
+        progress_ref.append(progress)
+        for message in messages:
+            progress.notify(message)
         manager.on_rollout = progress.update
-        runner.notify = lambda message: progress.console.print(f"wamctl: {message}", markup=False,
-                                                               style="yellow")
+        manager.on_evaluation = progress.evaluated
+        summary = manager.summary
         try:
             with progress:
                 summary = manager.run(total)
+                if n_blind:
+                    blind_store = store.sub(BLIND_DIR, _blind_config(config))
+                    blind_learner = _blind_learner(config)
+                    run_blind(runner, blind_learner, blind_store, summary, n_blind, seed, world_noise=world_noise,
+                              on_draw=lambda k, episode: progress.blind(k, episode, summary))
+                    store.write_summary(summary.to_dict())
         except KeyboardInterrupt:
             print(f"wamctl learn: interrupted after {manager.n_done} rollouts; continue with "
                   f"--resume {store.path}", file=sys.stderr)
             return 130
-    plot = plot_returns(summary, store.file(PLOT_FILE), title=f"Ball-in-a-Cup, seed {config.get('seed')}")
+    finally:
+        if backend is not None:
+            backend.close()
+    label = {"ballcup": "Ball-in-a-Cup"}.get(config["task"], config["task"])
+    plot = plot_run(summary, store.file(PLOT_FILE), title=f"{label}, {config['method']}, seed {config.get('seed')}")
     progress.final(summary)
-    print(json.dumps({"run_dir": str(store.path), "rollouts": summary.n, "first_success": summary.first_success,
-                      "successes": int(sum(summary.success)),
+    document = summary.to_dict()
+    print(json.dumps({"run_dir": str(store.path), "task": config["task"], "method": config["method"],
+                      "rollouts": summary.n_learning, "first_success": summary.first_success,
+                      "consistent_success": summary.consistent_success,
+                      "blind_first_success": summary.blind_first_success,
+                      "successes": document["successes"],
                       "success_rate_last_10": summary.recent_success_rate(),
-                      "best_return": max(summary.returns) if summary.returns else None,
+                      "best_return": document["best_return"], "final_mean_value":
+                          summary.evaluations[-1]["value"] if summary.evaluations else None,
                       "failed": len(summary.failed), "lost_attempts": summary.lost_attempts,
                       "plot": str(plot)}))
     return 0
+
+
+def _blind_config(config: dict[str, Any]) -> dict[str, Any]:
+    """The blind baseline's own ``config.json`` (inside the run's directory)."""
+    return {"format": RUN_FORMAT, "task": config["task"], "method": "blind", "seed": config.get("seed"),
+            "hyper": _blind_hyper(config), "world_noise": bool(config.get("world_noise")),
+            "of": "the blind baseline of the run one directory up: draws 1 … N of θ0 + σ ε, no updates"}
+
+
+def _blind_hyper(config: dict[str, Any]) -> dict[str, Any]:
+    """Blind sampling explores as the run's learner if that is PoWER, else as the task's PoWER."""
+    from wamctl.tasks import load_task
+
+    if config["method"] in ("power", "blind") and "sigma" in config["hyper"]:
+        return {"sigma": config["hyper"]["sigma"]}
+    return load_task(config["task"], **dict(config["task_options"])).default_hyper("blind")
+
+
+def _blind_learner(config: dict[str, Any]) -> Any:
+    import numpy as np
+
+    from wamctl.learners import make_learner
+    from wamctl.tasks import load_task
+
+    from ..episodes import BLIND_STREAM, world_seed
+
+    task = load_task(config["task"], **dict(config["task_options"]))
+    rng = np.random.default_rng(world_seed(config.get("seed"), BLIND_STREAM))
+    return make_learner("blind", task.initial_params(), structure=task.structure(), seed=rng,
+                        **_blind_hyper(config))

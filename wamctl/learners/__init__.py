@@ -10,6 +10,7 @@ enac       episodic natural actor-critic                                Peters &
 rwr        episodic reward-weighted regression                          Kober's eRWR sample
 pibb       PI^BB, probability-weighted averaging                        Stulp & Sigaud 2012
 cmaes      CMA-ES through pycma's ask/tell                              Hansen
+blind      σ-perturbations of θ0, no updates (the do-nothing baseline)  —
 =========  ===========================================================  ==========================
 
 Use :func:`make_learner` to build one by name.
@@ -22,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .base import Learner, PolicyStructure, Sample
+from .blind import Blind
 from .cmaes import CMAES
 from .enac import ENAC
 from .fdg import FDG
@@ -32,7 +34,7 @@ from .vpg import VPG
 
 #: Learners by the name ``make_learner`` and the CLI use.
 LEARNERS: dict[str, type[Learner]] = {"power": PoWER, "fdg": FDG, "vpg": VPG, "enac": ENAC,
-                                      "rwr": RWR, "pibb": PIBB, "cmaes": CMAES}
+                                      "rwr": RWR, "pibb": PIBB, "cmaes": CMAES, "blind": Blind}
 
 
 def hyper_parameters(name: str) -> dict[str, Any]:
@@ -70,4 +72,4 @@ def make_learner(name: str, theta0: np.ndarray, structure: PolicyStructure | Non
 
 
 __all__ = ["LEARNERS", "Learner", "PolicyStructure", "Sample", "make_learner", "hyper_parameters",
-           "PoWER", "FDG", "VPG", "ENAC", "RWR", "PIBB", "CMAES"]
+           "PoWER", "FDG", "VPG", "ENAC", "RWR", "PIBB", "CMAES", "Blind"]

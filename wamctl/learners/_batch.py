@@ -106,6 +106,13 @@ class BatchLearner(Learner):
             self._buffer[sample.index] = (sample, np.array(r, dtype=float))
 
 
+def noise_of(sample: Sample) -> np.ndarray:
+    """The per-step action noise of a sample that must have it (the gradient learners' own)."""
+    if sample.noise is None:
+        raise ValueError(f"rollout {sample.index} carries no action noise; it was not asked from this learner")
+    return sample.noise
+
+
 class ActionNoise:
     r"""Gaussian exploration on the policy output at every step, and its score function.
 

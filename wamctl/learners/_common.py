@@ -36,7 +36,8 @@ def check_rewards(rewards: Any, sample: Sample, learner: str, *, positive: bool 
                             f"features have {n_steps} steps")
     bad = np.flatnonzero(~np.isfinite(r))
     if bad.size:
-        raise LearningError(f"{learner}: rewards[{bad[0]}] = {float(r[bad[0]])} of rollout {sample.index} is not finite")
+        raise LearningError(f"{learner}: rewards[{bad[0]}] = {float(r[bad[0]])} of rollout {sample.index} "
+                            f"is not finite")
     if positive:
         neg = np.flatnonzero(r < 0)
         if neg.size:

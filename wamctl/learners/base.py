@@ -121,6 +121,25 @@ class Learner(ABC):
     def tell(self, sample: Sample, rewards: np.ndarray) -> None:
         """Report the per-step rewards, shape (T,), of ``sample``'s rollout."""
 
+    def initial_sample(self) -> Sample:
+        """Kober & Peters' rollout 0: the current mean, without exploration.
+
+        Kober's PoWER samples run the imitated parameters once, noise-free, before
+        they explore, and keep that rollout among the ones the update weighs. Run
+        it, then hand its rewards to :meth:`observe` (not :meth:`tell`: the learner
+        did not ask for it). It uses no randomness.
+        """
+        return Sample(self.mean.copy(), index=-1, info={"initial": True})
+
+    def observe(self, sample: Sample, rewards: np.ndarray) -> None:
+        """Take note of a rollout this learner did not ask for (the noise-free rollout 0).
+
+        Learners that keep a memory of rollouts (PoWER, RWR) add it to the memory
+        and update; the default ignores it (a batch estimator or an evolution
+        strategy has no place for a sample it did not draw).
+        """
+        return None
+
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue later (arrays allowed), for resume."""
         return {"theta": self.theta.copy(), "n_told": self.n_told,

@@ -53,7 +53,7 @@ class CMAES(BatchLearner):
         n = np.size(theta0)
         if n < 2:
             raise ValueError(f"CMA-ES needs at least 2 parameters, got {n}")
-        opts = {"verbose": -9, "verb_log": 0, "verb_disp": 0, "randn": None}
+        opts: dict[str, Any] = {"verbose": -9, "verb_log": 0, "verb_disp": 0, "randn": None}
         if batch_size is not None:
             opts["popsize"] = positive(batch_size, "batch_size", integer=True)
         opts.update(options or {})

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from ._batch import ActionNoise, BatchLearner
+from ._batch import ActionNoise, BatchLearner, noise_of
 from ._common import choice, episode_return, positive
 from .base import PolicyStructure, Sample
 
@@ -70,10 +70,10 @@ def enac_time_baseline(scores: list[np.ndarray], weighted_rewards: list[np.ndarr
     # of F w + Φ b = g, Φᵀ w + M b = r̄, i.e. b_k = ⟨a_k r_k⟩ - ⟨Ψ_k⟩ᵀ w.
     m = len(scores)
     cum = [np.cumsum(psi, axis=0) for psi in scores]
-    fisher = sum(c.T @ psi for c, psi in zip(cum, scores))
-    g = sum(c.T @ ar for c, ar in zip(cum, weighted_rewards))
-    elig = sum(cum).T                                                    # Φ, (n, K)
-    r_bar = sum(weighted_rewards)                                        # (K,)
+    fisher = np.sum([c.T @ psi for c, psi in zip(cum, scores)], axis=0)
+    g = np.sum([c.T @ ar for c, ar in zip(cum, weighted_rewards)], axis=0)
+    elig = np.sum(cum, axis=0).T                                         # Φ, (n, K)
+    r_bar = np.sum(weighted_rewards, axis=0)                             # (K,)
     inner = solve_or_pinv(m * fisher - elig @ elig.T, elig)             # (MF - ΦΦᵀ)⁻¹Φ, (n, K)
     q = (np.eye(elig.shape[1]) + elig.T @ inner) / m
     b = q @ (r_bar - elig.T @ solve_or_pinv(fisher, g))
@@ -112,7 +112,7 @@ class ENAC(BatchLearner):
         return Sample(self.theta.copy(), noise=self.exploration.draw(self.rng))
 
     def natural_gradient(self, samples: list[Sample], rewards: list[np.ndarray]) -> np.ndarray:
-        scores = [self.exploration.scores(s.noise) for s in samples]
+        scores = [self.exploration.scores(noise_of(s)) for s in samples]
         n_w = self.exploration.n_dims * self.exploration.n_basis
         w = np.zeros(self.theta.size)
         # only the explored (basis) parameters enter the Fisher matrix

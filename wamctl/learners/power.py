@@ -144,11 +144,31 @@ class PoWER(Learner):
         info = {"sigma": sigma.tolist()}
         if self.exploration == "episode":
             return Sample(self.theta + sigma * self.rng.standard_normal(sigma.size), index=index, info=info)
-        n_steps = self.structure.features.shape[0]
-        eps_t = sigma * self.rng.standard_normal((n_steps, sigma.size))
+        features = self.structure.features
+        if features is None:   # pragma: no cover - refused in __init__
+            raise ValueError("exploration='step' needs structure.features")
+        eps_t = sigma * self.rng.standard_normal((features.shape[0], sigma.size))
         return Sample(self.theta.copy(), eps_t=eps_t, index=index, info=info)
 
     def tell(self, sample: Sample, rewards: np.ndarray) -> None:
+        self._remember(sample, rewards)
+        self.n_told += 1
+        old = self.theta.copy()
+        self.theta = self._update(self.theta)
+        if self.adapt_variance and self.n_told > 1:    # as sample 2: not after the first rollout
+            self.sigma = self._adapted_sigma(old)
+
+    def observe(self, sample: Sample, rewards: np.ndarray) -> None:
+        """Rollout 0 (noise-free, ε = 0) joins the importance sampler like any other.
+
+        Its ε is zero, so it pulls the next means towards the imitation in
+        proportion to its return, as in Kober's samples, where the first rollout
+        runs the initial parameters without noise.
+        """
+        self._remember(sample, rewards)
+        self.theta = self._update(self.theta)
+
+    def _remember(self, sample: Sample, rewards: np.ndarray) -> None:
         n_steps = None if self.structure.features is None else self.structure.features.shape[0]
         if self.w_form == "simple" and self.exploration == "episode":
             n_steps = None                                     # black-box use: any horizon
@@ -157,11 +177,6 @@ class PoWER(Learner):
         self.memory.append(self._summarise(sample, r, sigma))
         self.memory.sort(key=lambda rec: -rec["R"])
         del self.memory[max(self.n_best, self.n_variance if self.adapt_variance else 0):]
-        self.n_told += 1
-        old = self.theta.copy()
-        self.theta = self._update(self.theta)
-        if self.adapt_variance and self.n_told > 1:    # as sample 2: not after the first rollout
-            self.sigma = self._adapted_sigma(old)
 
     # ------------------------------------------------------------------ maths
     def _summarise(self, sample: Sample, r: np.ndarray, sigma: np.ndarray) -> dict[str, Any]:

@@ -62,6 +62,14 @@ class RWR(Learner):
         return sample
 
     def tell(self, sample: Sample, rewards: np.ndarray) -> None:
+        self._fit(sample, rewards)
+        self.n_told += 1
+
+    def observe(self, sample: Sample, rewards: np.ndarray) -> None:
+        """Rollout 0 (noise-free) joins the regression's memory like any other."""
+        self._fit(sample, rewards)
+
+    def _fit(self, sample: Sample, rewards: np.ndarray) -> None:
         ex = self.exploration
         r = check_rewards(rewards, sample, "RWR", positive=True, n_steps=ex.n_steps)
         if sample.noise is None:
@@ -82,7 +90,6 @@ class RWR(Learner):
                             "rhs": np.einsum("t,dtb,td->db", q, ex.phi, acts)})
         self.memory.sort(key=lambda rec: -rec["R"])
         del self.memory[self.n_best:]
-        self.n_told += 1
         lhs = sum(rec["lhs"] for rec in self.memory)
         rhs = sum(rec["rhs"] for rec in self.memory)
         if not np.any(lhs):

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ._batch import ActionNoise, BatchLearner
+from ._batch import ActionNoise, BatchLearner, noise_of
 from ._common import choice, episode_return, positive
 from .base import PolicyStructure, Sample
 
@@ -79,7 +79,7 @@ class VPG(BatchLearner):
         return Sample(self.theta.copy(), noise=self.exploration.draw(self.rng))
 
     def gradient(self, samples: list[Sample], rewards: list[np.ndarray]) -> np.ndarray:
-        scores = [self.exploration.scores(s.noise) for s in samples]
+        scores = [self.exploration.scores(noise_of(s)) for s in samples]
         if self.estimator == "reinforce":
             returns = np.array([episode_return(r) for r in rewards])
             return reinforce_gradient(np.array([psi.sum(axis=0) for psi in scores]), returns)
