@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import threading
 import time
 from typing import Any
 
@@ -54,6 +55,8 @@ BALL_NAME = "ball"
 #: excess wall time is dropped and counted in ``describe()["overruns"]``
 #: instead of letting the backlog grow without bound.
 MAX_CATCH_UP = 0.1
+#: How long close() waits for the viewer's thread to finish [s].
+VIEWER_CLOSE_TIMEOUT = 5.0
 
 
 class MujocoBackend(Backend):
@@ -107,6 +110,7 @@ class MujocoBackend(Backend):
         self._seeded = seed is not None
         self.initial_noise = float(initial_noise)
         self._monitor = InstabilityMonitor(self._model, self._data)
+        self._ball_ref = self._find_ball(self._model, self._data)
         # live views (MjData's buffers never move): no per-tick attribute lookups
         self._qpos, self._qvel = self._data.qpos, self._data.qvel
         self._state = JointState()
@@ -118,6 +122,7 @@ class MujocoBackend(Backend):
         self._overruns = 0
         self._stale = False                   # data's derived quantities lag qpos/qvel
         self._viewer: Any = None
+        self._viewer_threads: list[threading.Thread] = []
         self._unstable: BackendFault | None = None   # survives activate(); only reset() clears it
 
     # -- scene checks ------------------------------------------------------------
@@ -152,6 +157,17 @@ class MujocoBackend(Backend):
         high[limited] = model.actuator_ctrlrange[ids_arr[limited], 1]
         return ids_arr, low, high
 
+    @staticmethod
+    def _find_ball(model: mujoco.MjModel, data: mujoco.MjData) -> tuple[np.ndarray, int] | None:
+        """(live view of the world positions, index) of the body or site ``"ball"``."""
+        body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, BALL_NAME)
+        if body >= 0:
+            return data.xpos, body
+        site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, BALL_NAME)
+        if site >= 0:
+            return data.site_xpos, site
+        return None
+
     # -- lifecycle hooks ------------------------------------------------------------
     def _open(self) -> None:
         self.fault = self._unstable = None
@@ -180,8 +196,14 @@ class MujocoBackend(Backend):
         if self._viewer is not None:
             try:
                 self._viewer.close()
+                # The passive viewer renders in a thread of its own: wait until it has
+                # destroyed its window and GL context, or an exit right after close()
+                # runs GLFW's terminate under it (a segfault in GLFW).
+                for thread in self._viewer_threads:
+                    thread.join(timeout=VIEWER_CLOSE_TIMEOUT)
             finally:
                 self._viewer = None
+                self._viewer_threads = []
 
     # -- Backend real-time API --------------------------------------------------------
     def read(self) -> JointState:
@@ -440,12 +462,18 @@ class MujocoBackend(Backend):
         self._data.xfrc_applied[:] = 0.0
 
     def ball_position(self) -> np.ndarray | None:
-        """World position [m] of the body or site named ``"ball"``, else ``None``."""
-        if mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_BODY, BALL_NAME) >= 0:
-            return self.body_position(BALL_NAME)
-        if mujoco.mj_name2id(self._model, mujoco.mjtObj.mjOBJ_SITE, BALL_NAME) >= 0:
-            return self.site_position(BALL_NAME)
-        return None
+        """World position [m] of the body or site named ``"ball"``, else ``None``.
+
+        Read every tick by Ball-in-a-Cup, so it only brings the kinematics up to
+        date (``mj_kinematics``, a fraction of the ``mj_forward`` that :attr:`data`
+        runs); the physics is untouched, ``mj_step`` recomputes all of it.
+        """
+        if self._ball_ref is None:
+            return None
+        positions, index = self._ball_ref
+        if self._stale:
+            mujoco.mj_kinematics(self._model, self._data)
+        return positions[index].copy()
 
     def open_viewer(self) -> Any:
         """Open MuJoCo's passive viewer on this simulation (sim only; needs a display).
@@ -468,7 +496,10 @@ class MujocoBackend(Backend):
                                "unset); render offscreen with MUJOCO_GL=egl instead")
         try:
             import mujoco.viewer
+
+            before = set(threading.enumerate())
             self._viewer = mujoco.viewer.launch_passive(self._model, self._data)
+            self._viewer_threads = [t for t in threading.enumerate() if t not in before]
         except Exception as err:  # GLFW/GL failures come as assorted exception types
             raise BackendError(f"sim: could not open the MuJoCo viewer: {err}") from err
         return self._viewer

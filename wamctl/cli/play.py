@@ -2,19 +2,33 @@
 
 SOURCE is one of
 
-* a run directory of ``wamctl learn``: ``--policy best`` (default) replays the
-  rollout with the highest return, ``--policy final`` the learner's mean after
-  the last update (``learner.npz``);
-* one rollout record of a run (``RUN/rollouts/00042.npz``): its parameters;
+* a run directory of ``wamctl learn ballcup``: ``--policy best`` (default)
+  replays the rollout with the highest return, ``--policy final`` the learner's
+  mean after the last update (``learner.npz``);
+* one rollout record of a run (``RUN/rollouts/00042.npz``): that rollout;
 * a demonstration file of ``wamctl teach``: the imitated DMP, unchanged.
 
-``--video OUT.gif`` (or ``.mp4``) renders the side camera offscreen with
+A stored rollout is replayed exactly as it ran: the same parameters, the same
+per-step exploration, the same world seed, in the simulation of the run's own
+scene, in lockstep. The replay is then compared with the record (return and
+ball path, to the float32 precision of the log); the JSON says
+``"bit_exact": true``, or the command refuses with exit 1 and says where the
+two part. A rollout recorded on the real arm (``--backend can``) cannot be
+replayed: the simulation is not that world.
+
+``--view`` opens MuJoCo's viewer (needs a display) on the run's camera and
+plays the simulation at wall-clock speed: the simulation still runs in
+lockstep (a paced viewer that let the wall clock decide the periods would show
+another rollout), and each tick waits until its time has come.
+
+``--video OUT.gif`` (or ``.mp4``) renders the scene camera offscreen with
 ``mujoco.Renderer`` (``MUJOCO_GL=egl`` is set for this process when it is not
 set already; it must be set before MuJoCo is first imported) and writes the
 frames with imageio: GIF always works, MP4 needs imageio's ffmpeg plugin
-(``pip install imageio[ffmpeg]``). ``--view`` opens MuJoCo's viewer (needs a
-display) and paces the simulation by the wall clock. Prints one JSON object:
-return, success, miss distance.
+(``pip install imageio[ffmpeg]``). Every frame names the rollout, its return
+and whether the ball is in the cup; the cup is translucent, so a caught ball
+can be seen. Progress goes to stderr. Prints one JSON object: return, success,
+miss distance, whether the replay equals the record.
 """
 from __future__ import annotations
 
@@ -23,84 +37,112 @@ import importlib.util
 import json
 import os
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..errors import ConfigError, RunDirectoryError
-from .common import add_backend_arguments, backend_options, positive_float, positive_int
+from ..errors import ConfigError, RunDirectoryError, WamError
+from .common import add_backend_arguments, non_negative_float, positive_int
 
 #: Frames per second of a video.
 VIDEO_FPS = 30
 #: Video size [pixels].
-VIDEO_WIDTH, VIDEO_HEIGHT = 480, 360
+VIDEO_WIDTH, VIDEO_HEIGHT = 640, 480
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
-        "play", help="run the best or final policy of a run (or a demonstration), optionally on video",
+        "play", help="replay the best or final policy of a run (or a demonstration), watch or film it",
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("source", type=Path, help="run directory, rollout record or demonstration file")
     add_backend_arguments(parser)
     parser.add_argument("--policy", choices=("best", "final"), default="best",
-                        help="run directories: the best rollout's parameters or the final mean (default best)")
-    parser.add_argument("--view", action="store_true", help="sim only: watch in MuJoCo's viewer")
+                        help="run directories: the best rollout or the final mean (default best)")
+    parser.add_argument("--view", action="store_true", help="watch in MuJoCo's viewer at wall-clock speed")
     parser.add_argument("--video", type=Path, default=None, metavar="OUT",
-                        help="sim only: render to OUT.gif or OUT.mp4")
+                        help="render to OUT.gif or OUT.mp4")
     parser.add_argument("--fps", type=positive_int, default=VIDEO_FPS, help=f"video frame rate (default {VIDEO_FPS})")
-    parser.add_argument("--hold", type=positive_float, default=None,
-                        help="seconds to hold the final pose (default: as in the run, else 1)")
+    parser.add_argument("--hold", type=non_negative_float, default=None,
+                        help="seconds to hold the final pose (default: as in the run, else 1); another "
+                             "hold than the record's is not a replay of it")
     parser.set_defaults(func=run)
 
 
 # -- what to play ---------------------------------------------------------------------------
+def _run_config(store: Any) -> dict[str, Any]:
+    from .learn import RUN_FORMAT
+
+    config = store.config
+    if config.get("format") != RUN_FORMAT:
+        raise RunDirectoryError(f"{store.path / 'config.json'}: field 'format' is {config.get('format')!r}, "
+                                f"expected {RUN_FORMAT!r}")
+    if config.get("task") != "ballcup":
+        raise ConfigError("play shows Ball-in-a-Cup runs; this run learned another task",
+                          source=str(store.path / "config.json"), field="task", value=config.get("task"))
+    return config
+
+
+def _record_plan(store: Any, config: dict[str, Any], index: int) -> dict[str, Any]:
+    record = store.read_rollout(index)
+    meta = record.meta
+    backend = (config.get("backend") or {}).get("name")
+    return {"task_options": config["task_options"], "params": record.params,
+            "noise": record.arrays.get("noise"), "eps_t": record.arrays.get("eps_t"),
+            "world_seed": meta.get("world_seed"), "label": f"rollout {index}", "record": record,
+            "recorded_on": backend}
+
+
 def resolve(source: Path, policy: str) -> dict[str, Any]:
-    """The DMP, its parameters, the scene and the episode settings to play.
+    """The task options, parameters, world seed and (for a stored rollout) the record to play.
 
     Raises
     ------
     RunDirectoryError, ConfigError
         The source is not a run directory, record or demonstration (named).
     """
+    from wamctl.tasks.ballcup.task import BallCupTask
+
     from ..store import DEMONSTRATION_FORMAT, Demonstration, RunStore, read_npz
+    from ..summary import RunSummary
 
     if source.is_dir():
         store = RunStore.open(source)
-        config = store.config
+        config = _run_config(store)
         if policy == "final":
             saved = store.read_learner()
             if saved is None or "mean" not in saved[0]:
                 raise RunDirectoryError(f"{store.file('learner.npz')}: missing; the run has no final "
                                         f"policy yet (use --policy best)")
-            params, label = saved[0]["mean"], f"final mean after {saved[1].get('n_told')} rollouts"
-        else:
-            summary = store.read_summary()
-            best = summary.get("best_rollout")
-            if best is None:
-                records = store.rollouts()
-                if not records:
-                    raise RunDirectoryError(f"{source}: no rollouts stored yet")
-                best = max(records, key=lambda r: float(np.sum(r.rewards))).index
-            params, label = store.read_rollout(int(best)).params, f"best rollout {best}"
-        return {"dmp": config["dmp"], "params": params, "scene": config.get("scene"),
-                "episode": config.get("episode", {}), "label": label}
+            return {"task_options": config["task_options"], "params": saved[0]["mean"], "world_seed": None,
+                    "label": f"final mean after {saved[1].get('n_told')} rollouts", "record": None}
+        best = RunSummary.from_dict(store.read_summary()).best
+        if best is None:
+            raise RunDirectoryError(f"{source}: no rollouts stored yet")
+        plan = _record_plan(store, config, best)
+        plan["label"] = f"best rollout ({best})"
+        return plan
     if not source.is_file():
         raise ConfigError("no such file or run directory", source=str(source))
     arrays, meta = read_npz(source)
     if meta.get("format") == DEMONSTRATION_FORMAT:
         demo = Demonstration.load(source)   # checks shapes and values, names what is wrong
-        return {"dmp": demo.dmp, "params": None, "scene": demo.meta.get("scene"), "episode": {},
-                "label": "imitation (demonstration)"}
+        options = BallCupTask(dmp=demo.dmp, scene=demo.meta.get("scene") or {}).options()
+        return {"task_options": options, "params": None, "world_seed": None,
+                "label": "imitation (demonstration)", "record": None}
     if "params" in arrays and source.parent.name == "rollouts":
-        config = RunStore.open(source.parent.parent).config
-        return {"dmp": config["dmp"], "params": arrays["params"], "scene": config.get("scene"),
-                "episode": config.get("episode", {}), "label": f"rollout {source.stem}"}
-    raise ConfigError("neither a demonstration nor a rollout record of a run directory",
-                      source=str(source))
+        store = RunStore.open(source.parent.parent)
+        config = _run_config(store)
+        try:
+            index = int(source.stem)
+        except ValueError:
+            raise ConfigError("a record is named like 00042.npz", source=str(source)) from None
+        return _record_plan(store, config, index)
+    raise ConfigError("neither a demonstration nor a rollout record of a run directory", source=str(source))
 
 
-# -- video ----------------------------------------------------------------------------------
+# -- watching and filming -------------------------------------------------------------------
 def _check_video_target(path: Path) -> None:
     suffix = path.suffix.lower()
     if suffix not in (".gif", ".mp4"):
@@ -114,84 +156,133 @@ def _check_video_target(path: Path) -> None:
         os.environ["MUJOCO_GL"] = "egl"
 
 
-class FrameGrabber:
-    """``observer`` for the episode: renders the side camera every 1/fps seconds."""
+class WallClockPacer:
+    """``observer`` that lets a lockstep simulation run no faster than the wall clock (for the viewer)."""
 
-    def __init__(self, backend: Any, fps: int) -> None:
-        import mujoco
-
-        from wamctl.tasks.ballcup.scene import VIDEO_CAMERA
-
-        try:
-            self.renderer = mujoco.Renderer(backend.model, VIDEO_HEIGHT, VIDEO_WIDTH)
-        except Exception as err:  # GL context creation fails in assorted ways
-            raise ConfigError(f"cannot render offscreen ({err}); MUJOCO_GL="
-                              f"{os.environ.get('MUJOCO_GL')!r} (EGL needs libEGL/Mesa)",
-                              field="--video") from err
-        self.backend, self.camera = backend, VIDEO_CAMERA
-        self.every = max(1, int(round(1.0 / (fps * backend.period))))
-        self.frames: list[np.ndarray] = []
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.start: float | None = None
 
     def __call__(self, tick: int, _: Any) -> None:
-        if tick % self.every == 0:
-            self.renderer.update_scene(self.backend.data, camera=self.camera)
-            self.frames.append(self.renderer.render().copy())
+        now = time.monotonic()
+        if self.start is None:
+            self.start = now - tick * self.period
+        delay = self.start + (tick + 1) * self.period - now
+        if delay > 0:
+            time.sleep(delay)
 
-    def write(self, path: Path, fps: int) -> Path:
-        import imageio.v3 as iio
 
-        from ..store import atomic_write_bytes
+class Observers:
+    """Several ``observer`` callbacks as one."""
 
-        frames = np.stack(self.frames)
-        if path.suffix.lower() == ".gif":
-            data = iio.imwrite("<bytes>", frames, extension=".gif", duration=1000.0 / fps, loop=0)
-        else:
-            data = iio.imwrite("<bytes>", frames, extension=".mp4", fps=fps)
-        self.renderer.close()
-        return atomic_write_bytes(path, data)
+    def __init__(self, *callbacks: Any) -> None:
+        self.callbacks = [c for c in callbacks if c is not None]
+
+    def __call__(self, tick: int, state: Any) -> None:
+        for callback in self.callbacks:
+            callback(tick, state)
+
+
+def _play(plan: dict[str, Any], args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """Run the plan once in the run's simulated scene; returns the result and facts for the JSON."""
+    from wamctl.tasks.ballcup.task import BallCupTask
+
+    from ..backend import create_backend
+    from .video import FrameGrabber, VideoProgress
+
+    options = dict(plan["task_options"])
+    if args.hold is not None:
+        options["episode"] = dict(options.get("episode") or {}, hold=args.hold)
+    task = BallCupTask(**options)
+    backend_options = task.backend_options()
+    backend_options["period"] = args.period if args.period != 0.002 else backend_options["period"]
+    backend: Any = create_backend("sim", **backend_options)   # the sim backend, with its viewer
+    params = task.initial_params() if plan["params"] is None else np.asarray(plan["params"], dtype=float)
+    with backend:
+        runner = task.make_runner(backend)
+        viewer = backend.open_viewer() if args.view else None
+        if viewer is not None:
+            _aim_viewer(viewer, backend)
+        grabber = FrameGrabber(backend, args.fps, VIDEO_WIDTH, VIDEO_HEIGHT) if args.video else None
+        progress = VideoProgress(runner.n_ticks) if grabber is not None else None
+        observer = Observers(grabber, progress, WallClockPacer(backend.period) if args.view else None)
+        if grabber is not None:
+            grabber.caption = plan["label"]
+        try:
+            result = runner.run_episode(params, noise=plan.get("noise"), eps_t=plan.get("eps_t"),
+                                        world_seed=plan.get("world_seed"), observer=observer)
+        finally:
+            if progress is not None:
+                progress.close()
+    facts: dict[str, Any] = {}
+    if grabber is not None:
+        grabber.finish(result)
+        facts["video"] = str(grabber.write(args.video, args.fps))
+        facts["frames"] = len(grabber.frames)
+    return result, facts
+
+
+def _aim_viewer(viewer: Any, backend: Any) -> None:
+    """Point the viewer at the scene's camera (arm, string, ball and cup in view)."""
+    import mujoco
+
+    from wamctl.tasks.ballcup.scene import VIDEO_CAMERA
+
+    camera = mujoco.mj_name2id(backend.model, mujoco.mjtObj.mjOBJ_CAMERA, VIDEO_CAMERA)
+    if camera >= 0:
+        with viewer.lock():
+            viewer.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            viewer.cam.fixedcamid = camera
+
+
+def compare_with_record(result: Any, record: Any) -> str | None:
+    """None if the replay reproduces the record, else where they part (a sentence)."""
+    stored_return = float(np.sum(record.rewards))
+    if result.ret != stored_return:
+        return f"the replay's return is {result.ret!r}, the record's {stored_return!r}"
+    for name in ("q", "ball"):
+        if name not in record.arrays:
+            continue
+        stored = record.arrays[name]
+        replay = result.arrays[name]
+        if stored.shape != replay.shape:
+            return f"the replay logged {replay.shape[0]} ticks of {name}, the record {stored.shape[0]}"
+        mismatch = ~((stored == replay) | (np.isnan(stored) & np.isnan(replay)))
+        if mismatch.any():
+            tick = int(np.argwhere(mismatch)[0][0])
+            return f"{name} differs from tick {tick} on"
+    return None
 
 
 # -- the command ------------------------------------------------------------------------------
 def run(args: argparse.Namespace) -> int:
-    from ..backend import create_backend
-
-    if (args.view or args.video) and args.backend != "sim":
-        raise ConfigError("--view and --video show the simulation only", field="--backend", value=args.backend)
+    if args.backend != "sim":
+        raise ConfigError("play replays rollouts in the simulation; on the arm use wamctl learn or move",
+                          field="--backend", value=args.backend)
     if args.video is not None:
         _check_video_target(args.video)
     plan = resolve(args.source, args.policy)
-
-    from wamctl.tasks.ballcup.episode import BallCupEpisode, EpisodeSettings
-    from wamctl.tasks.ballcup.scene import BallCupConfig, build_spec
-
-    from ..dmp import DMP
-
-    dmp = DMP.from_dict(plan["dmp"])
-    scene = BallCupConfig.from_dict(plan["scene"]) if plan.get("scene") else BallCupConfig()
-    episode = dict(plan["episode"])
-    if args.hold is not None:
-        episode["hold"] = args.hold
-    settings = EpisodeSettings(**episode)
-    options = backend_options(args)
-    if args.backend == "sim":
-        options["scene"] = build_spec(scene)
-        if args.view:
-            options["realtime"] = True
-    params = dmp.get_params() if plan["params"] is None else np.asarray(plan["params"], dtype=float)
-    backend = create_backend(args.backend, **options)
-    with backend:
-        if args.view:
-            backend.open_viewer()
-        runner = BallCupEpisode(backend, dmp, scene, settings)
-        grabber = FrameGrabber(backend, args.fps) if args.video is not None else None
-        result = runner.run_episode(params, observer=grabber)
+    record = plan.get("record")
+    if record is not None and plan.get("recorded_on") not in (None, "sim"):
+        raise ConfigError(f"{plan['label']} ran on the real arm (--backend {plan['recorded_on']}); the "
+                          f"simulation cannot replay that world (play --policy final runs its mean in simulation)",
+                          source=str(args.source))
+    result, facts = _play(plan, args)
     out: dict[str, Any] = {"source": str(args.source), "policy": plan["label"], "return": result.ret,
                            "success": result.success, "failed": result.failed,
-                           "miss_m": result.info.get("miss_m")}
+                           "miss_m": result.info.get("miss_m"), "world_seed": plan.get("world_seed")}
+    if record is not None:
+        if args.hold is not None:
+            out["bit_exact"] = None
+            out["note"] = "--hold differs from the record's episode: not a replay"
+        else:
+            problem = compare_with_record(result, record)
+            if problem is not None:
+                raise WamError(f"the replay of {plan['label']} does not reproduce the record ({problem}); "
+                               f"it was made by another version of wamctl or MuJoCo, so it is not shown as it was")
+            out["bit_exact"] = True
     if result.failed:
         out["fault"] = result.info.get("fault")
-    if grabber is not None:
-        out["video"] = str(grabber.write(args.video, args.fps))
-        out["frames"] = len(grabber.frames)
+    out.update(facts)
     print(json.dumps(out))
     return 0
