@@ -36,6 +36,16 @@ Exploration magnitudes are grid multipliers of a per-task unit
 (:data:`EXPLORATION_UNIT`, in the units of θ: DMP weights, and rad for the
 swing-up goal); step sizes are log-spaced.
 
+Ball-in-a-Cup (``--tasks ballcup``) is judged by what its table reports, success,
+with ONE criterion for every method: the mean over runs of the share of the
+learner's mean's evaluations (after rollouts 0, 5, …, 200) in which the ball ends
+in the cup — the area under the mean's success curve, so "consistent early"
+scores best — ties broken by the area of the return curve above. A run there
+costs minutes, so each method gets one small grid (:func:`ballcup_grid`) on
+:data:`BALLCUP_TUNE_RUNS` runs, no refinement and no stability stage, and the
+seeds (``TUNE_SEED``'s children) are disjoint from the benchmark's
+(``--seed 0``'s children) and from ``wamctl learn --seed 1 … 20``.
+
 Usage (from the repository root; reach, viapoint and swingup × the paper's five methods
 take ≈ 20–25 min on 2 cores shared with other work, PoWER's rollouts being the dearest)::
 
@@ -70,7 +80,10 @@ from wamctl.tasks import TUNING_FILE, load_task  # noqa: E402
 DEFAULT_TASKS = ("reach", "viapoint", "swingup", "kober1d")
 #: Rollouts per tuning run: the benchmark's own budgets. (Half budgets chose eNAC and
 #: FDG step sizes that were stable for 1000 rollouts and diverged in some runs by 2000.)
-TUNE_BUDGET = {"reach": 2000, "viapoint": 2000, "swingup": 500, "kober1d": 1000}
+TUNE_BUDGET = {"reach": 2000, "viapoint": 2000, "swingup": 500, "kober1d": 1000, "ballcup": 200}
+#: Runs per grid point on Ball-in-a-Cup, and how often its mean is evaluated there.
+BALLCUP_TUNE_RUNS = 3
+BALLCUP_EVAL_EVERY = 5
 #: Root seed of the tuning runs (the benchmark uses --seed 0 by default).
 TUNE_SEED = 20_081_208
 #: One unit of parameter-space exploration per task, in θ's units (DMP weights; the
@@ -87,6 +100,9 @@ SCORE_FROM = 20
 CRITERION = (f"mean over runs of the area under the run's curve on log10(rollouts) from {SCORE_FROM} to the "
              "budget, normalised by the log range; curve = -log10(cost) on reaching tasks, the return "
              "otherwise; points with a failed run or a run ending below theta0 are excluded")
+BALLCUP_CRITERION = ("mean over runs of the share of the learner's mean's evaluations (after 0, 5, ..., 200 "
+                     "rollouts) in which the ball ends in the cup, ties broken by the mean evaluated return; "
+                     "points with a failed run are excluded")
 #: Samples of the uniform log-rollout grid on which the area is taken.
 AREA_SAMPLES = 400
 #: Half-decade grids of exploration multipliers, decade grids of step sizes.
@@ -154,6 +170,102 @@ def grid_for(method: str, unit: list[float]) -> Grid:
     raise KeyError(method)
 
 
+def ballcup_grid(method: str) -> Grid:
+    """The one Ball-in-a-Cup grid per method (DMP weights in forcing units, 7 × 31 of them).
+
+    Parameter-space σ (PoWER, PI^BB, CMA-ES) around the scale at which blind
+    sampling starts to succeed (``wamctl bench ballcup``: ~0.5 % at σ = 4, ~12 % at
+    10); per-step action noise (eNAC, RWR) a few times larger, since a basis
+    function averages it over its ~40 steps.
+    """
+    n = 7 * 31
+    if method == "power":
+        return [{"sigma": [k] * n, "n_best": best, "adapt_variance": adapt, "weighting": "q",
+                 "w_form": "diagonal", "exploration": "episode"}
+                for k in (5.0, 7.0, 10.0) for best in (3, 10) for adapt in (False, True)]
+    if method == "pibb":
+        return [{"sigma": k, "adapt_covariance": adapt} for k in (5.0, 10.0) for adapt in (False, True)]
+    if method == "cmaes":
+        return [{"sigma": k} for k in (5.0, 10.0, 20.0)]
+    if method == "rwr":
+        return [{"sigma": k, "n_best": 10} for k in (30.0, 100.0, 300.0)]
+    if method == "enac":
+        return [{"sigma": k, "step_size": a, "batch_size": 50} for k in (30.0, 100.0) for a in (10.0, 100.0, 1000.0)]
+    raise KeyError(f"no Ball-in-a-Cup grid for {method!r}")
+
+
+def ballcup_score(summaries: list[dict[str, Any]]) -> tuple[float, float]:
+    """:data:`BALLCUP_CRITERION` of a point's runs (their ``RunSummary`` documents)."""
+    shares = [np.mean([bool(e["success"]) for e in s["evaluations"]]) for s in summaries]
+    values = [np.mean([float(e["value"]) for e in s["evaluations"]]) for s in summaries]
+    return float(np.mean(shares)), float(np.mean(values))
+
+
+def _ballcup_run(spec: RunSpec) -> tuple[dict[str, Any] | None, str | None]:
+    try:
+        return run_learning(spec).summary, None
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError, LearningError) as err:
+        return None, f"{type(err).__name__}: {err}"[:200]
+
+
+def tune_ballcup(methods: list[str], runs: int, workers: int) -> dict[str, Any]:
+    """Every method's :func:`ballcup_grid` on ``runs`` tuning seeds, scored by :data:`BALLCUP_CRITERION`."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    start = time.perf_counter()
+    budget = TUNE_BUDGET["ballcup"]
+    children = np.random.SeedSequence(TUNE_SEED).spawn(runs)
+    points = [(m, h) for m in methods for h in ballcup_grid(m)]
+    specs = [RunSpec(task="ballcup", method=m, hyper=tuple(sorted(h.items())), seed=children[r], rollouts=budget,
+                     eval_points=(0, budget), run_index=r, eval_every=BALLCUP_EVAL_EVERY)
+             for m, h in points for r in range(runs)]
+    print(f"tuning ballcup: {len(points)} points × {runs} runs on {workers} workers", file=sys.stderr)
+    outcomes: list[Any] = [None] * len(specs)
+    with ProcessPoolExecutor(max_workers=workers) as pool, Progress(
+            TextColumn("tuning ballcup"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+            console=Console(stderr=True)) as progress:
+        bar = progress.add_task("runs", total=len(specs))
+        futures = {pool.submit(_ballcup_run, spec): i for i, spec in enumerate(specs)}
+        for future in as_completed(futures):
+            outcomes[futures[future]] = future.result()
+            progress.advance(bar)
+    table: dict[str, Any] = {}
+    for method in methods:
+        rows = []
+        for p, (m, hyper) in enumerate(points):
+            if m != method:
+                continue
+            mine = outcomes[p * runs:(p + 1) * runs]
+            errors = [e for _, e in mine if e is not None]
+            summaries = [s for s, e in mine if e is None]
+            share, value = ballcup_score(summaries) if not errors else (None, None)
+            rows.append({"hyper": _compact(hyper), "score": share, "tie_break": value,
+                         "consistent_success": [s["consistent_success"] for s in summaries],
+                         "first_success": [s["first_success"] for s in summaries],
+                         **({"error": errors[0]} if errors else {})})
+        scored = [r for r in rows if r["score"] is not None]
+        best = max(scored, key=lambda r: (r["score"], r["tie_break"])) if scored else None
+        chosen = next(h for m, h in points if m == method and _compact(h) == best["hyper"]) if best else {}
+        table[method] = {"grid": rows, "chosen": chosen, "chosen_score": best["score"] if best else None,
+                         "criterion": BALLCUP_CRITERION}
+        print(f"  ballcup   {method:6s} score {table[method]['chosen_score']!s:>8} chosen "
+              f"{best['hyper'] if best else None}", file=sys.stderr)
+    wall = time.perf_counter() - start
+    meta = {"runs": runs, "seed": TUNE_SEED, "budget": budget, "score": BALLCUP_CRITERION,
+            "eval_every": BALLCUP_EVAL_EVERY, "last_tuning_wall_s": round(wall, 1), "workers": workers}
+    return {"ballcup": table, "_meta": {"ballcup": meta}}
+
+
+def _compact(hyper: dict[str, Any]) -> dict[str, Any]:
+    """A grid point as stored in the table: a uniform σ list written as its one value."""
+    out = dict(hyper)
+    sigma = out.get("sigma")
+    if isinstance(sigma, list) and len(set(sigma)) == 1:
+        out["sigma"] = f"{sigma[0]:g} x {len(sigma)}"
+    return out
+
+
 def refine(point: dict[str, Any]) -> Grid:
     """Stage-2 neighbours of the best stage-1 point (step size if it has one, else σ)."""
     key = "step_size" if "step_size" in point else "sigma"
@@ -168,6 +280,8 @@ def refine(point: dict[str, Any]) -> Grid:
 
 #: Methods this script can tune.
 METHODS = ("power", "enac", "vpg", "fdg", "rwr", "pibb", "cmaes")
+#: Methods with a Ball-in-a-Cup grid (FDG and VPG need ≥ 218 rollouts per update there).
+BALLCUP_METHODS = ("power", "enac", "rwr", "pibb", "cmaes")
 
 
 def _safe_run(spec: RunSpec) -> tuple[list[float] | None, str | None]:
@@ -232,7 +346,7 @@ def _evaluate(points: list[tuple[str, str, dict[str, Any]]], runs: int,
              for task, method, hyper in points for r in range(runs)]
     outcomes = _map_with_progress(pool, specs)
     rows = []
-    for p, (task, method, hyper) in enumerate(points):
+    for p, (task, _method, hyper) in enumerate(points):
         mine = outcomes[p * runs:(p + 1) * runs]
         errors = [e for c, e in mine if e is not None]
         curves = [c for c, e in mine if e is None]
@@ -321,6 +435,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tasks", default=",".join(DEFAULT_TASKS))
     parser.add_argument("--methods", default=",".join(m for m in METHODS if m in LEARNERS))
     parser.add_argument("--runs", type=int, default=5)
+    parser.add_argument("--ballcup-runs", type=int, default=BALLCUP_TUNE_RUNS,
+                        help=f"runs per grid point on ballcup (default {BALLCUP_TUNE_RUNS})")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", type=Path, default=TUNING_FILE)
     args = parser.parse_args(argv)
@@ -334,7 +450,14 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"argument --methods: unknown method {m!r}")
     if args.runs < 1 or args.workers < 1:
         parser.error("argument --runs/--workers: must be >= 1")
-    table = tune(tasks, methods, args.runs, args.workers)
+    table: dict[str, Any] = {}
+    closed_form = [t for t in tasks if t != "ballcup"]
+    if closed_form:
+        table = tune(closed_form, methods, args.runs, args.workers)
+    if "ballcup" in tasks:
+        ballcup = tune_ballcup([m for m in methods if m in BALLCUP_METHODS], args.ballcup_runs, args.workers)
+        table.setdefault("_meta", {}).update(ballcup.pop("_meta"))
+        table.update(ballcup)
     # merge into an existing file so tuning one method does not forget the others
     old = json.loads(args.out.read_text()) if args.out.exists() else {}
     for task, entries in table.items():

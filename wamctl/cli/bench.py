@@ -13,6 +13,7 @@ BENCHES = (
     "wamctl.bench.loop",
     "wamctl.bench.dmp",
     "wamctl.bench.learning",
+    "wamctl.bench.ballcup",
     "wamctl.bench.can",
     "wamctl.bench.faults",
 )
