@@ -349,7 +349,10 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     # its period is stopped (wamctl.loop.OverrunPolicy). The DMP is integrated at
     # the same step.
     period = 0.01
-    physics = MujocoArm(scene=build_spec(), q0=robot.START, period=period)
+    # a light string (5 segments, no string contacts): the emulator thread shares this
+    # process and a shared host; what is tested is where the episode's ball comes from
+    light = BallCupConfig(n_segments=5, string_contacts=False)
+    physics = MujocoArm(scene=build_spec(light), q0=robot.START, period=period)
     # the emulated operator presses Shift+Activate after a fault (a stall of this busy host
     # in the start phase is retried, and the retry waits for the pendant)
     wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address, auto_activate=0.2).start()
@@ -360,7 +363,8 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     try:
         backend.open()
         wam.press("activate")
-        result = BallCupEpisode(backend, dmp).run_episode(dmp.get_params())
+        result = BallCupEpisode(backend, dmp, light, EpisodeSettings(attempts=6),
+                                notify=lambda _: None).run_episode(dmp.get_params())
     finally:
         backend.close()
         wam.stop()

@@ -10,8 +10,12 @@
 (b) Pinocchio (through :class:`wamctl.dynamics.ArmDynamics`) and MuJoCo, both
     reading ``wam7.xml``: gravity g(q) = ``qfrc_bias`` at zero velocity,
     C(q, v) v + g = ``qfrc_bias``, M qdd + C v + g + D v = ``mj_inverse``, and
-    M = ``mj_fullM``; contacts off, states inside the joint ranges (limits
-    are constraints too and would leak into ``mj_inverse``).
+    M = ``mj_fullM``; contacts and the joints' dry friction off (MuJoCo's
+    ``frictionloss`` is a constraint, which Pinocchio does not solve, and would
+    leak into ``mj_inverse`` as joint limits would), states inside the joint ranges.
+(c) The friction and armature tables reach both: MuJoCo's ``dof_damping``,
+    ``dof_frictionloss`` and ``dof_armature``, Pinocchio's ``damping``,
+    ``friction`` and ``armature``.
 """
 from __future__ import annotations
 
@@ -56,7 +60,41 @@ def dh_frames(q: np.ndarray) -> list[np.ndarray]:
 def mj():
     model = mujoco.MjModel.from_xml_path(str(WAM7_XML))
     model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_FRICTIONLOSS
     return model, mujoco.MjData(model)
+
+
+def test_the_friction_and_armature_tables_are_in_the_one_model_for_both_engines():
+    from wamctl.robot import ARMATURE, DAMPING, FRICTION
+
+    model = mujoco.MjModel.from_xml_path(str(WAM7_XML))
+    np.testing.assert_allclose(model.dof_damping, DAMPING, rtol=1e-6)
+    np.testing.assert_allclose(model.dof_frictionloss, FRICTION, rtol=1e-6)
+    np.testing.assert_allclose(model.dof_armature, ARMATURE, rtol=1e-6)
+    pin_model = ArmDynamics().model
+    np.testing.assert_allclose(pin_model.damping, DAMPING, rtol=1e-6)
+    np.testing.assert_allclose(pin_model.friction, FRICTION, rtol=1e-6)
+    np.testing.assert_allclose(pin_model.armature, ARMATURE, rtol=1e-6)
+    assert (FRICTION > 0).all() and (DAMPING > 0).all()
+
+
+def test_dry_friction_holds_a_joint_below_its_threshold_and_not_above():
+    """The Coulomb friction acts as MuJoCo's friction constraint: a gravity-compensated
+    J7 pushed by 80 % of its friction torque hardly turns; at 200 % it accelerates."""
+    from wamctl.robot import FRICTION
+
+    model = mujoco.MjModel.from_xml_path(str(WAM7_XML))
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    dynamics = ArmDynamics()
+    turned = {}
+    for share in (0.8, 2.0):
+        data = mujoco.MjData(model)
+        for _ in range(500):
+            data.ctrl[:] = dynamics.gravity(data.qpos)
+            data.ctrl[6] += share * FRICTION[6]
+            mujoco.mj_step(model, data)
+        turned[share] = abs(float(data.qpos[6]))
+    assert turned[0.8] < 0.005 < 0.05 < turned[2.0], turned
 
 
 @pytest.fixture(scope="module")

@@ -101,7 +101,13 @@ def test_move_to_reaches_the_goal_within_limits_on_a_model_arm():
 def sim(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo may write MUJOCO_LOG.TXT into the cwd
     from wamctl.backend import create_backend
+    import mujoco
+
     with create_backend("sim") as backend:
+        # the arm without its joints' dry friction (wamctl.robot.FRICTION): these tests hold
+        # the arm to a reference within a few mrad, which SL's soft wrist gains do not
+        # against 0.1 N m of stiction (J7: 0.1 / 2.5 = 40 mrad)
+        backend.model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_FRICTIONLOSS
         yield backend
 
 

@@ -28,10 +28,12 @@ def random_q(rng: np.random.Generator) -> np.ndarray:
     return JOINT_LOWER + (JOINT_UPPER - JOINT_LOWER) * rng.uniform(0.1, 0.9, N_JOINTS)
 
 
-def arm_spec(disable_contacts: bool = False) -> mujoco.MjSpec:
+def arm_spec(disable_contacts: bool = False, disable_friction: bool = False) -> mujoco.MjSpec:
     spec = mujoco.MjSpec.from_file(str(WAM7_XML))
     if disable_contacts:
         spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    if disable_friction:   # the joints' dry friction is a constraint, which Pinocchio's terms omit
+        spec.option.disableflags |= mujoco.mjtDisableBit.mjDSBL_FRICTIONLOSS
     return spec
 
 
@@ -160,7 +162,7 @@ def test_torque_is_clipped_to_the_motor_range():
 def test_forward_dynamics_match_pinocchio_aba(dynamics):
     """MuJoCo's qacc = aba(q, dq, tau - D dq) (Pinocchio has no joint damping)."""
     rng = np.random.default_rng(11)
-    with MujocoBackend(scene=arm_spec(disable_contacts=True)) as sim:
+    with MujocoBackend(scene=arm_spec(disable_contacts=True, disable_friction=True)) as sim:
         for _ in range(20):
             q, dq = random_q(rng), rng.uniform(-2.0, 2.0, N_JOINTS)
             sim.reset(q, dq)
@@ -177,7 +179,7 @@ def test_one_period_of_free_fall_matches_semi_implicit_euler(dynamics):
     """
     rng = np.random.default_rng(5)
     h = 0.002
-    with MujocoBackend(period=h, physics_dt=h, scene=arm_spec(disable_contacts=True)) as sim:
+    with MujocoBackend(period=h, physics_dt=h, scene=arm_spec(disable_contacts=True, disable_friction=True)) as sim:
         sim.activate()
         for _ in range(10):
             q, dq = random_q(rng), rng.uniform(-1.0, 1.0, N_JOINTS)

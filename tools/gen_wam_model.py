@@ -93,7 +93,8 @@ def mjcf() -> str:
         out.append(f'{pad}  <joint name="{robot.JOINT_NAMES[i]}" type="hinge" axis="0 0 1" '
                    f'range="{robot.JOINT_LOWER[i]:.6g} {robot.JOINT_UPPER[i]:.6g}" '
                    f'armature="{robot.ARMATURE[i]:.6g}" damping="{robot.DAMPING[i]:.6g}" '
-                   f'frictionloss="{robot.FRICTION[i]:.6g}"/>')
+                   f'frictionloss="{robot.FRICTION[i]:.6g}" solreffriction="{_fmt(robot.FRICTION_SOLREF)}" '
+                   f'solimpfriction="{_fmt(robot.FRICTION_SOLIMP)}"/>')
         m, com, inertia = link_inertial_in_body(i)
         full = [inertia[0, 0], inertia[1, 1], inertia[2, 2], inertia[0, 1], inertia[0, 2], inertia[1, 2]]
         out.append(f'{pad}  <inertial pos="{_fmt(com)}" mass="{m:.12g}" fullinertia="{_fmt(full)}"/>')

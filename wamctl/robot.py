@@ -77,9 +77,22 @@ ARMATURE = np.array([0.11, 0.11, 0.11, 0.034, 0.0016, 0.0016, 0.0004])
 DAMPING = np.array([0.05, 0.05, 0.05, 0.05, 0.05, 0.05, 0.05])
 #: Coulomb (dry) joint friction [N m] (MuJoCo ``frictionloss``: a friction
 #: constraint that also holds the joint at rest below this torque, i.e. stiction).
-#: The nominal ``joint_i_dryfriction = 0.4`` of the same SimuRLacra model; it is 20 %
-#: of J7's 2 N m torque limit, so the light wrist tracks worst.
-FRICTION = np.array([0.4, 0.4, 0.4, 0.4, 0.4, 0.4, 0.4])
+#: The same model's joint default, ``frictionloss=".1"`` on every WAM joint
+#: (SimuRLacra ``wam_7dof_bic.xml``). Its domain parameter ``joint_i_dryfriction``
+#: is 0.4 nominally, but that is randomised for sim-to-real, not identified, and on
+#: J7 (2 N m limit, SL's Kp = 2.5 N m/rad) it would leave 0.16 rad of tracking
+#: error: no WAM learns Ball-in-a-Cup with a wrist like that. No public per-joint
+#: identification of the WAM's friction was found (Pineda Rico et al., SIMULTECH
+#: 2012, identify one, but their table could not be read).
+FRICTION = np.array([0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1])
+#: How hard MuJoCo's dry-friction constraint is (``solreffriction`` time constant [s]
+#: and damping ratio, ``solimpfriction``). MuJoCo's dry friction is a soft constraint;
+#: with its default softness (0.02 s, impedance 0.9-0.95) the light wrist crept 0.3 rad
+#: in 0.5 s under 80 % of its friction torque, i.e. no stiction at all. Two physics
+#: steps of 1 ms and an impedance of 0.99 bring that creep to ~3 mrad while the torque
+#: beyond the threshold still accelerates the joint freely (tests/test_model.py).
+FRICTION_SOLREF = (0.002, 1.0)
+FRICTION_SOLIMP = (0.99, 0.999, 0.001)
 
 #: Mechanical joint stops [rad] (WAM user's manual, Table 6).
 JOINT_LOWER = np.array([-2.6, -2.0, -2.8, -0.9, -4.76, -1.6, -3.0])

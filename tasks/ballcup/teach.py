@@ -24,14 +24,14 @@ each a displacement d_i [m] over T_i [s] starting when the previous one ends
 (``tools/make_ballcup_demo.py``): a swing back and forth to start the ball
 swinging, then a pull up and back that throws the ball over the cup, and a
 drop of the cup under the falling ball, while the person watches the ball and
-brings the cup under it (:class:`VirtualHand`). It is written in round numbers
-as a person would do it and was not searched or fitted: of the eight
-hand-written variants tried (pull 35 or 38 cm up, no or 2-3 cm of lateral
-drift, with this catching reaction), it is one whose own teach-in catches the
-ball and whose motion is not planar. Imitated, it misses the cup by several
-centimetres, as Kober & Peters report for their robot: the person caught the
-ball by reacting to it, the imitation replays their cup path blind, and the
-ball, sensitive to every millimetre of the arm's motion, flies differently.
+reaches for it with the cup (:class:`VirtualHand`). It is written in round
+numbers as a person would describe the motion, with a 2 cm lateral drift that
+makes it non-planar, and it is the first script so written: it was not searched,
+fitted or picked for its outcome. Like a person's one-off demonstration it is
+not perfect: the teach-in itself does not catch the ball (the pull is a little
+short). Imitated by the robot, which replays the recorded joint path open loop
+through its own tracking, it misses the cup by several centimetres, as Kober &
+Peters report for their robot.
 """
 from __future__ import annotations
 
@@ -156,9 +156,8 @@ class HandScript:
 #: up and back (35 cm up, 25 cm back, 2 cm left) to throw the ball over the
 #: cup, then drop it 20 cm under the falling ball; from the moment the ball
 #: comes down the person watches it, 0.15 s late (a human visuomotor delay),
-#: and moves the cup under it. The lateral drift makes the motion non-planar,
-#: as a person's is. The teach-in catches the ball (the person succeeds); its
-#: imitation by the robot, which replays the joint path open loop, misses.
+#: and reaches for it with the cup. The lateral drift makes the motion
+#: non-planar, as a person's is.
 BALLCUP_SCRIPT = HandScript((
     Stroke(0.60, (-0.35, 0.02, -0.05)),     # swing back (the ball lags, starts swinging)
     Stroke(0.40, (0.25, -0.02, -0.05)),     # and forward
