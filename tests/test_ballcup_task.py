@@ -70,10 +70,12 @@ def test_options_rebuild_the_same_task(task):
         tasks.load_task("ballcup", scene={"cup_radius": 0.1})
 
 
-def test_power_defaults_use_the_tasks_exploration_and_blind_shares_it(task):
-    from wamctl.tasks.ballcup import EXPLORATION_SIGMA
+def test_power_defaults_are_the_tuned_ones_and_blind_shares_their_sigma(task):
+    from wamctl.tasks import _tuning
+    from wamctl.tasks.ballcup import power_hyper
 
     hyper = task.default_hyper("power")
     assert len(hyper["sigma"]) == 7 * 31
-    assert hyper["sigma"][0] == EXPLORATION_SIGMA[0] and hyper["sigma"][-1] == EXPLORATION_SIGMA[-1]
+    tuned = _tuning().get("ballcup", {}).get("power", {}).get("chosen")
+    assert hyper == (tuned if tuned else power_hyper(31))
     assert task.default_hyper("blind") == {"sigma": hyper["sigma"]}

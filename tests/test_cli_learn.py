@@ -282,3 +282,20 @@ def test_play_view_under_xvfb_replays_the_record_exactly(tmp_path, full_run):
     out = json.loads(done.stdout)
     assert out["bit_exact"] is True
     assert out["return"] == RunStore.open(full_run).read_summary()["best_return"]
+
+
+def test_a_benchmark_run_on_seed_k_is_wamctl_learn_seed_k(full_run):
+    """`wamctl bench learning --seeds 3-3` runs what `wamctl learn --seed 3` ran, rollout for
+    rollout (the benchmark only keeps no records and evaluates at more points)."""
+    from wamctl.experiment import make_specs, run_learning
+    from wamctl.tasks import load_task
+
+    task = load_task("ballcup")
+    spec = make_specs("ballcup", ["power"], {"power": task.default_hyper("power")}, runs=1, rollouts=N, seed=0,
+                      n_eval=3, eval_every=5, seeds=[3])[0]
+    result = run_learning(spec)
+    summary = RunStore.open(full_run).read_summary()
+    assert result.summary["returns"] == summary["returns"]
+    assert result.summary["first_success"] == summary["first_success"]
+    scheduled = [e for e in result.summary["evaluations"] if e["scheduled"]]
+    assert [e["value"] for e in scheduled] == [e["value"] for e in summary["evaluations"]]

@@ -15,7 +15,7 @@ def test_kill9_trials_lose_nothing_and_resume_to_the_uninterrupted_run(tmp_path)
     assert report.trials == 2 and report.rollouts_lost == 0 and report.records_changed == 0
     assert report.resumed_equal_uninterrupted == 2
     for trial in report.details:
-        assert trial["problems"] == [] and trial["records_after"] == 3
+        assert trial["problems"] == [] and trial["records_after"] == 4   # rollouts 0 … 3
     assert report.disk_full["ok"], report.disk_full
     assert report.disk_full["exit_code"] == 1 and "No space left" in report.disk_full["message"]
     assert report.damaged_record["ok"], report.damaged_record

@@ -206,7 +206,11 @@ class EvaluationPlan:
 
     def due(self, n: int) -> bool:
         """Is the mean evaluated after ``n`` rollouts?"""
-        return n in self.at or (self.every > 0 and n % self.every == 0)
+        return n in self.at or self.scheduled(n)
+
+    def scheduled(self, n: int) -> bool:
+        """Is ``n`` on the every-``every`` schedule (what consistent success is judged on)?"""
+        return self.every > 0 and n % self.every == 0
 
     def to_dict(self) -> dict[str, Any]:
         return {"every": self.every, "at": list(self.at), "noisy": self.noisy}
@@ -413,7 +417,8 @@ class EpisodeManager:
         else:
             result = self.runner.run_episode(mean)
         evaluation: dict[str, Any] = {"after": after, "value": result.value, "return": result.ret,
-                                      "success": result.success, "failed": bool(result.failed)}
+                                      "success": result.success, "failed": bool(result.failed),
+                                      "scheduled": self.plan.scheduled(after)}
         for key in ("miss_m",):
             if key in result.info:
                 evaluation[key] = result.info[key]

@@ -163,6 +163,19 @@ def freeze_options(options: dict[str, Any]) -> tuple[tuple[str, Any], ...]:
                         for k, v in options.items()))
 
 
+def run_seed(seed: np.random.SeedSequence) -> int:
+    """The integer root of a run's world seeds.
+
+    ``SeedSequence(k)`` (not spawned) is ``wamctl learn --seed k``: its learner draws
+    from ``default_rng(k)`` (the same stream) and its world seeds from ``k``, so a
+    benchmark run on it repeats that command's rollouts exactly. A spawned child
+    (the default benchmark seeds) uses its first 32-bit word.
+    """
+    if not seed.spawn_key and isinstance(seed.entropy, int) and 0 <= seed.entropy < 2**63:
+        return int(seed.entropy)
+    return int(seed.generate_state(1)[0])
+
+
 def run_learning(spec: RunSpec) -> RunResult:
     """Run one learning run; a pure function of ``spec``.
 
@@ -183,7 +196,7 @@ def run_learning(spec: RunSpec) -> RunResult:
     learner = make_learner(spec.method, task.initial_params(), structure=task.structure(),
                            seed=rng, **dict(spec.hyper))
     plan = EvaluationPlan(every=spec.eval_every, at=tuple(spec.eval_points))
-    seed = int(spec.seed.generate_state(1)[0])
+    seed = run_seed(spec.seed)
     manager = EpisodeManager(runner, learner, NullStore(), seed, plan=plan, world_noise=spec.world_noise)
     summary = manager.run(spec.rollouts)
     curve = evaluation_points(summary.evaluations, spec.eval_points)
@@ -195,13 +208,20 @@ def run_learning(spec: RunSpec) -> RunResult:
 def make_specs(task: str, methods: Sequence[str], hyper: Mapping[str, Mapping[str, Any]], runs: int,
                rollouts: int, seed: int, *, n_eval: int = DEFAULT_N_EVAL,
                task_options: Mapping[str, Any] | None = None, eval_every: int = 0,
-               world_noise: bool = False) -> list[RunSpec]:
+               world_noise: bool = False, seeds: Sequence[int] | None = None) -> list[RunSpec]:
     """The ``len(methods) × runs`` specs of a benchmark.
 
     Run r of every method gets the same child seed ``SeedSequence(seed).spawn(runs)[r]``
-    (common random numbers across methods, independent across runs).
+    (common random numbers across methods, independent across runs); with ``seeds``,
+    run r gets ``SeedSequence(seeds[r])`` instead, i.e. what ``wamctl learn --seed
+    seeds[r]`` runs (:func:`run_seed`).
     """
-    children = np.random.SeedSequence(seed).spawn(runs)
+    if seeds is not None:
+        if len(seeds) != runs:
+            raise ValueError(f"{len(seeds)} seeds for {runs} runs")
+        children = [np.random.SeedSequence(int(k)) for k in seeds]
+    else:
+        children = np.random.SeedSequence(seed).spawn(runs)
     points = eval_points(rollouts, n_eval)
     options = freeze_options(dict(task_options or {}))
     return [RunSpec(task=task, method=m, hyper=tuple(sorted(dict(hyper.get(m, {})).items())),
@@ -319,5 +339,5 @@ def summarize_method(results: Iterable[RunResult], log_cost: bool = False,
 
 
 __all__ = ["DEFAULT_N_EVAL", "RunResult", "RunSpec", "censored_quartiles", "eval_points", "freeze_options",
-           "make_specs", "progress_measure", "rollouts_to_fraction", "run_learning", "run_many",
+           "make_specs", "progress_measure", "rollouts_to_fraction", "run_learning", "run_many", "run_seed",
            "success_statistics", "summarize_method"]

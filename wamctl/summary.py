@@ -11,8 +11,9 @@ From those the run is judged by
     The first evaluation point n from which the mean policy succeeded in at least
     :data:`CONSISTENT_NEEDED` of :data:`CONSISTENT_WINDOW` consecutive (noise-free)
     evaluations, i.e. the evaluations after n, n + k, …, n + 9k rollouts (every
-    k-th rollout, k = the run's ``eval_every``). A window must be complete: with N
-    rollouts, points after N − 9k cannot be judged yet (None).
+    k-th rollout, k = the run's ``eval_every``; evaluations off that schedule,
+    a benchmark's curve points, are not counted). A window must be complete: with
+    N rollouts, points after N − 9k cannot be judged yet (None).
 ``success_rate_last_10``
     The share of successes among the last 10 learning rollouts (exploration on).
 ``blind_first_success``
@@ -147,8 +148,9 @@ class RunSummary:
 
     @property
     def consistent_success(self) -> int | None:
-        return consistent_point([e["after"] for e in self.evaluations],
-                                [e.get("success") for e in self.evaluations])
+        """Judged on the evaluations of the regular schedule only (a benchmark adds others)."""
+        regular = [e for e in self.evaluations if e.get("scheduled", True)]
+        return consistent_point([e["after"] for e in regular], [e.get("success") for e in regular])
 
     @property
     def blind_first_success(self) -> int | None:

@@ -22,14 +22,17 @@ Defaults and the exploration knob
 ---------------------------------
 PoWER explores every DMP weight with a standard deviation σ_j per joint j,
 in weight units (the forcing units of :mod:`wamctl.dmp`; the imitated weights
-are of order 10–1000). σ is given per joint (``--sigma`` takes one value or
-seven), and the default :data:`EXPLORATION_SIGMA` is the same for all joints:
-σ = 10. With it, measured with ``wamctl bench learning --task ballcup
---methods power --runs 20`` (20 seeds × 100 rollouts): the ball went into the
-cup within 100 rollouts in 20 of 20 runs, first success after 2–65 rollouts
-(median 19.5), the noise-free return of the mean rose from 0.70 (the
-imitation) to 0.98 ± 0.02, and 90 % (median) of the last 10 rollouts of a run
-were successes. What else was tried is in :data:`TUNING_RECORD`.
+are of order 10–1000). Its defaults (σ, the importance sampler's size, the
+variance adaptation) are the ones ``tools/tune_learning.py --tasks ballcup``
+chose in ``tasks/tuning.json`` (by the share of successful evaluations of the
+learner's mean over 200 rollouts, on tuning seeds only, the same criterion for
+every method); :data:`EXPLORATION_SIGMA` and :data:`POWER_HYPER` are what
+applies without that file. ``--sigma`` sets σ per joint (one value or seven).
+The trade-off the tuning meets, measured with ``wamctl bench ballcup``: a σ
+small enough that blind sampling almost never succeeds (~1 % at σ = 4-5) leaves
+PoWER stuck where the ball just grazes the outside of the rim (a miss of
+~5.8 cm, return 0.71: throws that come closer hit the rim and bounce off,
+scoring less), and a σ that gets over the rim lets blind sampling succeed too.
 """
 from __future__ import annotations
 
@@ -51,28 +54,12 @@ EXPLORATION_SIGMA: tuple[float, ...] = (10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0
 #: The other PoWER hyper-parameters (Kober's: 10 best rollouts, constant σ).
 POWER_HYPER: dict[str, Any] = {"n_best": 10, "weighting": "q", "w_form": "diagonal",
                                "exploration": "episode"}
-#: What was tried for σ (uniform over joints; rollouts to the first success).
-#: "seeds" = independent PoWER runs of 100 rollouts from the built-in demo.
-TUNING_RECORD: tuple[dict[str, Any], ...] = (
-    {"sigma": 10.0, "seeds": 20, "success_within_100": 20, "first_success_median": 19.5,
-     "first_success_range": (2, 65), "final_return_mean": 0.982, "last10_success_median": 0.9,
-     "note": "chosen: fast enough, and the learned mean is consistently good"},
-    {"sigma": 20.0, "seeds": 20, "success_within_100": 20, "first_success_median": 9.0,
-     "first_success_range": (1, 43), "last10_return_mean": 0.76,
-     "note": "first success sooner, but the late rollouts scatter more (mean return of the "
-             "last 10: 0.76); seeds 0-19 of numpy.random.default_rng"},
-    {"sigma": 40.0, "seeds": 3, "first_success": (2, 6, 7), "last10_return_mean": (0.45, 0.65, 0.24),
-     "note": "exploration too wide: most late rollouts miss"},
-    {"sigma": 10.0, "seeds": 3, "first_success": (5, 42, 8), "last10_return_mean": (0.77, 0.93, 0.78),
-     "note": "first screening at sigma 10 (seeds 0-2, learnrun script)"},
-)
 
 
 def power_hyper(n_basis: int, sigma: tuple[float, ...] = EXPLORATION_SIGMA) -> dict[str, Any]:
     """PoWER's keyword arguments for a 7-joint DMP with ``n_basis`` weights per joint."""
     per_param = np.repeat(np.asarray(sigma, dtype=float), n_basis)
     return {"sigma": per_param.tolist(), **POWER_HYPER}
-
 
 
 def __getattr__(name: str) -> Any:

@@ -78,6 +78,16 @@ def _methods(text: str) -> list[str]:
     return names
 
 
+def _seed_range(text: str) -> list[int]:
+    try:
+        first, last = (int(v) for v in text.split("-"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"give FIRST-LAST, e.g. 1-20, got {text!r}") from None
+    if not 0 <= first <= last:
+        raise argparse.ArgumentTypeError(f"give 0 <= FIRST <= LAST, got {text!r}")
+    return list(range(first, last + 1))
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:
     from wamctl.tasks import TASKS
 
@@ -93,6 +103,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--rollouts", type=positive_int, default=None,
                         help="rollouts per run (default: the task's budget)")
     parser.add_argument("--seed", type=int, default=0, help="root seed (default 0)")
+    parser.add_argument("--seeds", type=_seed_range, default=None, metavar="FIRST-LAST",
+                        help="run r uses seed FIRST + r exactly as `wamctl learn --seed` does (its runs "
+                             "then repeat those commands' rollouts); --runs must be LAST - FIRST + 1")
     parser.add_argument("--eval-points", type=positive_int, default=DEFAULT_N_EVAL,
                         help=f"log-spaced evaluation points per curve (default {DEFAULT_N_EVAL})")
     parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
@@ -133,8 +146,11 @@ def run(args: argparse.Namespace) -> int:
     rollouts = args.rollouts or task.default_rollouts
     hyper = {m: task.default_hyper(m) for m in args.methods}
     has_success = task.name in SUCCESS_TASKS
+    if args.seeds is not None and len(args.seeds) != args.runs:
+        raise ConfigError(f"gives {len(args.seeds)} seeds for --runs {args.runs}", field="--seeds",
+                          value=f"{args.seeds[0]}-{args.seeds[-1]}")
     specs = make_specs(args.task, args.methods, hyper, args.runs, rollouts, args.seed, n_eval=args.eval_points,
-                       eval_every=task.eval_every if has_success else 0)
+                       eval_every=task.eval_every if has_success else 0, seeds=args.seeds)
     success_at = tuple(sorted({n for n in SUCCESS_AT if n < rollouts} | {rollouts})) if has_success else ()
     console = Console(stderr=True)
     start = time.perf_counter()
@@ -154,6 +170,7 @@ def run(args: argparse.Namespace) -> int:
                     for m, rs in by_method.items()},
         "reference_returns": task.reference_returns(), "is_reaching": task.is_reaching,
         "runs": args.runs, "budget": rollouts, "seed": args.seed, "success_at": list(success_at),
+        "seeds": None if args.seeds is None else [args.seeds[0], args.seeds[-1]],
         "eval_every": task.eval_every if has_success else None,
         "workers": None if args.scheduler else args.workers, "scheduler": args.scheduler,
         "wall_s": round(wall, 3), "cpu_s": round(sum(r.cpu_s for r in results), 3), "png": None,
