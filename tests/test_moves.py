@@ -100,8 +100,9 @@ def test_move_to_reaches_the_goal_within_limits_on_a_model_arm():
 @pytest.fixture
 def sim(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)  # MuJoCo may write MUJOCO_LOG.TXT into the cwd
-    from wamctl.backend import create_backend
     import mujoco
+
+    from wamctl.backend import create_backend
 
     with create_backend("sim") as backend:
         # the arm without its joints' dry friction (wamctl.robot.FRICTION): these tests hold
