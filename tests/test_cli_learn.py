@@ -299,3 +299,20 @@ def test_a_benchmark_run_on_seed_k_is_wamctl_learn_seed_k(full_run):
     assert result.summary["first_success"] == summary["first_success"]
     scheduled = [e for e in result.summary["evaluations"] if e["scheduled"]]
     assert [e["value"] for e in scheduled] == [e["value"] for e in summary["evaluations"]]
+
+
+def test_a_noisy_lab_is_seeded_per_rollout_and_evaluated_from_noisy_starts(tmp_path, capsys):
+    args = ["learn", "ballcup", "--world-noise", "lab", "--rollouts", "2", "--blind", "0", "--eval-every", "2",
+            "--seed", "5"]
+    assert main([*args, "--run-dir", str(tmp_path / "a")]) == 0
+    assert main([*args, "--run-dir", str(tmp_path / "b")]) == 0
+    capsys.readouterr()
+    a, b = RunStore.open(tmp_path / "a"), RunStore.open(tmp_path / "b")
+    assert a.read_summary()["returns"] == b.read_summary()["returns"]       # reproducible per seed
+    seeds = [r.meta["world_seed"] for r in a.rollouts()]
+    assert all(isinstance(s, int) for s in seeds) and len(set(seeds)) == 3
+    evaluations = a.read_evaluations()
+    assert [e["after"] for e in evaluations] == [0, 2] and all(len(e["noisy"]) == 3 for e in evaluations)
+    assert a.config["world_noise"] is True and a.config["task_options"]["world_noise"]["start_jitter"] > 0
+    assert main(["learn", "ballcup", "--world-noise", "lab", "--backend", "can", "--rollouts", "1"]) == 2
+    assert "world noise is simulated" in capsys.readouterr().err
