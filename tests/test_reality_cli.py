@@ -50,7 +50,7 @@ def test_bad_reality_options_exit_2(capsys, args, words):
 
 def test_a_run_records_the_drawn_reality_and_resumes_on_the_same_arm(tmp_path, capsys):
     assert main(["learn", "ballcup", "--reality", "lab", "--reality-seed", "3", "--rollouts", "1",
-                 "--run-dir", "run", "--hold", "0.2"]) == 0
+                 "--run-dir", "run", "--hold", "0.2", "--blind", "0"]) == 0
     config = RunStore.open(tmp_path / "run").config
     recorded = config["backend"]["reality"]
     assert recorded == draw(load_reality("lab"), 3).to_dict(record=True)
@@ -61,7 +61,7 @@ def test_a_run_records_the_drawn_reality_and_resumes_on_the_same_arm(tmp_path, c
     assert main(["learn", "ballcup", "--resume", str(tmp_path / "run"), "--rollouts", "2"]) == 0
     assert RunStore.open(tmp_path / "run").config["backend"]["reality"] == recorded
     records = RunStore.open(tmp_path / "run").rollouts()
-    assert len(records) == 2 and all(np.isfinite(r.rewards).all() for r in records)
+    assert len(records) == 3 and all(np.isfinite(r.rewards).all() for r in records)   # rollout 0 + 2
 
 
 def _imports(path: Path) -> list[str]:

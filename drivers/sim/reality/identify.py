@@ -14,7 +14,9 @@ prediction is, to first order, linear in the errors a reality profile states:
       + F_c \\circ \\operatorname{sign}(\\dot q) + \\Delta b \\circ \\dot q
       - \\sum_i \\epsilon_i\\, M2JT_{:,i} (J2MT\\, \\tau_{cmd})_i
 
-with ``Y_k`` the columns of link *k* in Pinocchio's joint-torque regressor,
+with ``tau_nom`` the nominal model's inverse dynamics including its viscous
+and dry friction (``D dq + F_0 sign(dq)``, the MJCF ``damping`` and ``frictionloss``),
+``Y_k`` the columns of link *k* in Pinocchio's joint-torque regressor,
 ``pi_k`` its nominal inertial parameters (m, m c, I_O), ``e_k`` the relative
 mass error (``pi_k' = (1 + e_k) pi_k``), ``delta_k`` the COM offset, ``F_c`` and
 ``Delta b`` the added Coulomb and viscous friction, ``epsilon_i`` the torque
@@ -222,6 +224,9 @@ def identify_arm(logs: Sequence[EpisodeLog], *, profile: Reality | None = None, 
     pis = [model.inertias[k + 1].toDynamicParameters() for k in range(N_JOINTS)]
     dpis = [_com_columns(model.inertias[k + 1]) for k in range(N_JOINTS)]
     damping = np.asarray(dyn.damping, dtype=float)
+    # the nominal model's own dry friction (MJCF frictionloss, which Pinocchio parses into
+    # model.friction): the fit is of the *added* Coulomb level, as a profile states it
+    coulomb = np.asarray(model.friction, dtype=float)
     half = window // 2
     use = np.zeros(N_JOINTS, dtype=bool)
     use[list(joints)] = True
@@ -237,7 +242,7 @@ def identify_arm(logs: Sequence[EpisodeLog], *, profile: Reality | None = None, 
             if not rows.any():
                 continue
             Y = pin.computeJointTorqueRegressor(model, data, q_s[i], dq[i], ddq[i])
-            nominal = pin.rnea(model, data, q_s[i], dq[i], ddq[i]) + damping * dq[i]
+            nominal = pin.rnea(model, data, q_s[i], dq[i], ddq[i]) + damping * dq[i] + coulomb * np.sign(dq[i])
             command = tau[i - delay_ticks]
             motor = transmission.j2mt @ command
             A_i = np.hstack([np.column_stack([Y[:, 10 * k:10 * k + 10] @ pis[k] for k in range(N_JOINTS)]),

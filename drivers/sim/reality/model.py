@@ -43,7 +43,9 @@ cable transmissions was found to set it, so it is left out rather than made up.
 """
 from __future__ import annotations
 
+import importlib
 import logging
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +54,7 @@ import numpy as np
 
 from wamctl.robot import JOINT_NAMES, N_JOINTS
 
-from ..scene import STAND_SCENE
+from ..scene import SCENES, STAND_SCENE, SceneLike
 from .profile import Reality
 
 _log = logging.getLogger(__name__)
@@ -67,10 +69,12 @@ class RealityModelError(ValueError):
     """A reality's physical error cannot be applied to this scene (named in the message)."""
 
 
-def scene_spec(scene: None | str | Path | mujoco.MjSpec | mujoco.MjModel) -> mujoco.MjSpec:
+def scene_spec(scene: SceneLike) -> mujoco.MjSpec:
     """A private, editable :class:`mujoco.MjSpec` of any scene the sim backend takes.
 
-    ``None`` is the default stand scene, a path an MJCF file, a spec is copied
+    ``None`` is the default stand scene, a name or ``{"name": ..., **options}``
+    a registered scene (:data:`~wamctl.drivers.sim.scene.SCENES`) built by its
+    builder, a path an MJCF file, a spec is copied
     (the caller's spec is never changed). A compiled ``MjModel`` cannot be
     edited before compilation.
 
@@ -81,6 +85,8 @@ def scene_spec(scene: None | str | Path | mujoco.MjSpec | mujoco.MjModel) -> muj
     """
     if scene is None:
         return mujoco.MjSpec.from_file(str(STAND_SCENE))
+    if isinstance(scene, Mapping) or (isinstance(scene, str) and scene in SCENES):
+        return _named_spec(scene)
     if isinstance(scene, (str, Path)):
         path = Path(scene)
         if not path.is_file():
@@ -92,6 +98,25 @@ def scene_spec(scene: None | str | Path | mujoco.MjSpec | mujoco.MjModel) -> muj
         raise RealityModelError("a reality is applied to a scene before it is compiled: pass an MJCF "
                                 "path or a mujoco.MjSpec, not a compiled MjModel")
     raise TypeError(f"sim scene must be None, an MJCF path or a mujoco.MjSpec, got {type(scene).__name__}")
+
+
+def _named_spec(scene: str | Mapping[str, Any]) -> mujoco.MjSpec:
+    """The spec of a registered scene, before it is compiled (as ``load_scene`` builds it)."""
+    options = {"name": scene} if isinstance(scene, str) else dict(scene)
+    name = options.pop("name", None)
+    if not isinstance(name, str) or name not in SCENES:
+        raise ValueError(f"sim scene: a scene given as a dict needs a 'name' out of "
+                         f"{', '.join(sorted(SCENES))}; got {name!r}")
+    target = SCENES[name]
+    if isinstance(target, Path):
+        if options:
+            raise ValueError(f"sim scene {name!r} is an MJCF file and takes no options, got {sorted(options)}")
+        return mujoco.MjSpec.from_file(str(target))
+    module_name, _, function = target.partition(":")
+    spec = getattr(importlib.import_module(module_name), function)(**options)
+    if not isinstance(spec, mujoco.MjSpec):
+        raise TypeError(f"sim scene {name!r}: its builder returned {type(spec).__name__}, not a mujoco.MjSpec")
+    return spec
 
 
 def apply_to_spec(spec: mujoco.MjSpec, reality: Reality) -> dict[str, Any]:
