@@ -11,8 +11,8 @@ One step is one whole rollout::
 
 * **action**: the 7 × 31 DMP weights as an offset from the imitated θ0,
   normalised: ``Box(-1, 1, (217,))`` and θ = θ0 + ``ACTION_SCALE`` · action,
-  ``ACTION_SCALE`` = 100 weight units (PoWER's default exploration is σ = 10
-  per weight, see :mod:`wamctl.tasks.ballcup`).
+  ``ACTION_SCALE`` = 100 weight units (PoWER explores with σ of the order of
+  10 per weight, see :mod:`wamctl.tasks.ballcup`).
 * **observation**: the context of the episode, the same at every reset (the
   start joint angles [rad] and the ball's start position [m], shape (10,)); after
   the step, the final joint angles and ball position (clipped into the box:
@@ -44,7 +44,7 @@ except ImportError as err:   # one message naming the extra, not a traceback
 
 #: Registered environment id.
 ENV_ID = "wamctl/BallInCupDMP-v0"
-#: DMP weight units per unit of action (10 × PoWER's default σ).
+#: DMP weight units per unit of action (about 10 × PoWER's σ).
 ACTION_SCALE = 100.0
 #: Half-width of the observed ball workspace [m].
 BALL_BOX = 3.0
