@@ -101,19 +101,16 @@ def _faults(node: Any) -> list[dict[str, Any]]:
     return found
 
 
-def annotate(result: Any, report: ProbeReport) -> None:
-    """Add the probe's figures to ``result.info`` and a ``cause`` to each of its faults.
+def attribute_faults(faults: list[dict[str, Any]], report: ProbeReport) -> None:
+    """Add ``cause`` and ``probe_late_us`` to each fault record (a dict with ``quantity``,
+    ``message`` and ``wall_ns``) against ``report``'s late wake-ups and window.
 
     A stall (quantity ``"overrun"``) is judged over its hold (``value`` [s]);
     any other fault over the two periods before it.
     """
-    info = getattr(result, "info", None)
-    if not isinstance(info, dict):
-        return
-    info["host_probe"] = report.as_dict()
     window = (report.start_ns, report.end_ns)
     slack = round(report.period * 1e9)
-    for fault in _faults({k: v for k, v in info.items() if k != "host_probe"}):
+    for fault in faults:
         when = fault.get("wall_ns")
         if when is None:
             continue
@@ -122,3 +119,19 @@ def annotate(result: Any, report: ProbeReport) -> None:
             and math.isfinite(value) else 2 * report.period
         fault.update(attribute(int(when), round(span * 1e9), report.wakeups, window,
                                slack_ns=slack).as_dict())
+
+
+def annotate(result: Any, report: ProbeReport, faults_against: ProbeReport | None = None) -> None:
+    """Add the probe's figures to ``result.info`` and a ``cause`` to each of its faults.
+
+    ``report`` covers the result's window (its figures go into ``info["host_probe"]``);
+    the faults are attributed against ``faults_against`` if given (e.g. the late
+    wake-ups since the previous window ended: a fault of the time between two
+    windows is attributed too), else against ``report``.
+    """
+    info = getattr(result, "info", None)
+    if not isinstance(info, dict):
+        return
+    info["host_probe"] = report.as_dict()
+    attribute_faults(_faults({k: v for k, v in info.items() if k != "host_probe"}),
+                     report if faults_against is None else faults_against)

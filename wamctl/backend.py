@@ -109,6 +109,13 @@ class Backend(ABC):
         simulation paced by the wall clock).
     fault : BackendFault or None
         The reason for the last :attr:`Status.ERROR`.
+    held_command : ndarray, shape (7,), or None
+        The torque [N m] the backend holds now, as the last control loop handed
+        it over (None: none since :meth:`activate`). Loops start from it, so the
+        torque-rate limit holds across runs and across loops on one backend (an
+        episode, the hold between episodes, the next episode); :meth:`activate`
+        and :meth:`deactivate` clear it (a backend that drops its held torque
+        otherwise, such as a simulator's reset, clears it too).
     """
 
     #: Registry name, set by subclasses.
@@ -120,6 +127,7 @@ class Backend(ABC):
         self.period = float(period)
         self.lockstep = False
         self.fault: BackendFault | None = None
+        self.held_command: np.ndarray | None = None
         self._lifecycle = Lifecycle.CLOSED
 
     # -- lifecycle -----------------------------------------------------------------
@@ -146,6 +154,7 @@ class Backend(ABC):
         if self._lifecycle is Lifecycle.ACTIVE:
             return
         self.fault = None
+        self.held_command = None
         self._activate()
         self._lifecycle = Lifecycle.ACTIVE
 
@@ -153,6 +162,7 @@ class Backend(ABC):
         """Stop accepting torques and idle the arm. Never raises on a dead link."""
         if self._lifecycle is not Lifecycle.ACTIVE:
             return
+        self.held_command = None
         try:
             self._deactivate()
         finally:

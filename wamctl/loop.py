@@ -26,11 +26,14 @@ tick*; the loop keeps running the damping stop until every joint is slower
 than ``STOP_VELOCITY`` or ``STOP_DURATION`` has passed, then calls
 ``backend.idle()``; Ctrl-C (KeyboardInterrupt) during a run is treated the
 same way (fault ``"interrupted"``), and any other exception from a controller
-or hook idles the backend at once and propagates. The torque-rate limit also holds across runs: a run that
-follows a clean run on the same, still active backend starts from the last
-command sent (a first run after activation has no previous command, so only
-its magnitude is bounded). A backend fault (read or write returned ERROR) means the
-backend cannot be trusted to execute commands: it is idled at once. Either way
+or hook idles the backend at once and propagates. The torque-rate limit
+also holds across runs: a run on a still active backend starts from the
+command it holds (:attr:`wamctl.backend.Backend.held_command`, whichever loop
+sent it; a first run after activation has no previous command, so only its
+magnitude is bounded). A run may also end early and cleanly when ``until()``
+says so (the hold between episodes ends that way when the next episode is
+asked for). A backend fault (read or write returned ERROR) means the backend
+cannot be trusted to execute commands: it is idled at once. Either way
 :meth:`ControlLoop.run` *returns* (errors are status values inside the loop)
 and :meth:`LoopResult.raise_for_fault` turns the fault into
 :class:`wamctl.errors.SafetyFault` with the :class:`~wamctl.safety.FaultRecord`.
@@ -300,11 +303,10 @@ class ControlLoop:
         self.stall = stall
         self._tau_cmd = np.zeros(robot.N_JOINTS)
         self._tau_sent = np.zeros(robot.N_JOINTS)
-        self._continues = False  # the backend still holds our last command
 
     def run(self, controller: Controller, n_ticks: int, *,
             on_tick: Callable[[int, JointState], None] | None = None,
-            log: EpisodeLog | None = None) -> LoopResult:
+            log: EpisodeLog | None = None, until: Callable[[], bool] | None = None) -> LoopResult:
         """Run ``controller`` for ``n_ticks`` ticks (fewer if a fault stops it).
 
         Parameters
@@ -317,6 +319,10 @@ class ControlLoop:
             raise; keep it allocation-free.
         log : EpisodeLog, optional
             Filled with up to ``len(log)`` rows.
+        until : callable () -> bool, optional
+            Asked after every tick; the run ends cleanly (no fault, the backend
+            still active and holding the last command) after the first tick for
+            which it returns True. Keep it cheap (a flag in shared memory).
 
         Returns
         -------
@@ -329,10 +335,10 @@ class ControlLoop:
         backend, clock, safety = self.backend, self.clock, self.safety
         record = FaultRecord(self.record_ticks)  # per run: results keep their own
         backend.open()
-        # only a backend that stayed active since our last run still holds our
-        # last command; one deactivated in between starts from zero torque
-        continues = self._continues and backend.is_active
         backend.activate()
+        # a backend still active holds the last command a loop sent it (this one's or
+        # another's); one (re)activated since holds none and starts from zero torque
+        previous = backend.held_command
         stop_ticks = max(1, math.ceil(STOP_DURATION / self.period))
         capacity = n_ticks + stop_ticks
         lateness = np.zeros(capacity, dtype=np.int64)
@@ -351,10 +357,8 @@ class ControlLoop:
         else:
             controller.reset(state)
             self.stop.reset(state)
-            # a backend still active after a clean run keeps our last command:
-            # the first new command must not jump away from it either
-            safety.reset(state, tau_sent if continues else None)
-        self._continues = False
+            # the first new command must not jump away from the one the backend holds
+            safety.reset(state, previous)
 
         gc_was_enabled = gc.isenabled()
         gc.disable()  # a gen-1 collection is ~1 ms: never inside a tick
@@ -411,6 +415,7 @@ class ControlLoop:
                         rows.tau[k] = tau_sent
                         rows.n = k + 1
                     status = backend.write(tau_sent)
+                    backend.held_command = tau_sent
                     safety.sent(tau_sent)
                     if on_tick is not None:
                         on_tick(k, state)
@@ -419,6 +424,8 @@ class ControlLoop:
                     k += 1
                     if fault is None and status is Status.ERROR:
                         fault = self._backend_fault(k - 1, state)
+                    elif until is not None and fault is None and until():
+                        break
             except KeyboardInterrupt:  # the operator stops the arm: a fault, damped
                 fault = Fault.interrupted(k, state.t)
             except BaseException:
@@ -431,7 +438,6 @@ class ControlLoop:
                     executed = self._damping_stop(k, stop_ticks, lateness, started, compute, whole)
                 backend.idle()
             final = backend.read().copy()
-            self._continues = fault is None and backend.is_active
         finally:
             if beat is not None:
                 beat[HB_ARMED] = 0
@@ -480,6 +486,7 @@ class ControlLoop:
             self.safety.clip(tau)
             t2 = now_ns()
             status = backend.write(tau)
+            backend.held_command = tau
             compute[k] = t2 - t1
             whole[k] = now_ns() - t0
             k += 1

@@ -23,6 +23,10 @@ def python_probe_main(argv: list[str] | None = None) -> int:
     line: ``cycles``, ``histogram`` (µs -> count below one period), ``max_us``,
     ``spikes`` ([wake ns, lateness ns] beyond the trigger), ``spikes_total``,
     ``sched_fifo``. Uses no numpy and allocates nothing while it measures.
+
+    With ``--stream`` (:class:`wamctl.probestream.SessionProbe`) it prints
+    ``ready <monotonic_ns> fifo|other`` and then ``<wake_ns> <lateness_ns>`` for
+    every wake-up, written every 10 ms or so (after the wake-up was measured).
     """
     import argparse
     import ctypes
@@ -37,6 +41,7 @@ def python_probe_main(argv: list[str] | None = None) -> int:
     parser.add_argument("--capacity", type=int, default=100_000)
     parser.add_argument("--offset-us", type=int, default=0,
                         help="release this long after each multiple of the period")
+    parser.add_argument("--stream", action="store_true", help="print every wake-up as it happens")
     args = parser.parse_args(argv)
     period = args.period_us * 1000
     trigger = args.trigger_us * 1000
@@ -69,6 +74,8 @@ def python_probe_main(argv: list[str] | None = None) -> int:
     deadline = -(-(start - offset) // period) * period + offset   # k T + offset
     if deadline <= start:
         deadline += period
+    if args.stream:
+        return _stream(args, start, deadline, period, stop, fifo)
     print(f"ready {start}", flush=True)
     while not stop[0]:
         delay = deadline - now()
@@ -98,6 +105,35 @@ def python_probe_main(argv: list[str] | None = None) -> int:
               "histogram": {str(i): c for i, c in enumerate(histogram) if c},
               "spikes": [[spikes[2 * i], spikes[2 * i + 1]] for i in range(kept)]}
     print(json.dumps(result), flush=True)
+    return 0
+
+
+def _stream(args: Any, start: int, deadline: int, period: int, stop: list[bool], fifo: bool) -> int:
+    """The ``--stream`` schedule: every wake-up printed, in batches every ~10 ms."""
+    now, sleep = time.monotonic_ns, time.sleep
+    out = sys.stdout
+    batch = max(1, 10_000_000 // period)
+    lines: list[str] = []
+    print(f"ready {start} {'fifo' if fifo else 'other'}", flush=True)
+    try:
+        while not stop[0]:
+            delay = deadline - now()
+            if delay > 0:
+                sleep(delay / 1e9)
+            woke = now()
+            late = woke - deadline
+            lines.append(f"{woke} {late if late > 0 else 0}\n")
+            if len(lines) >= batch:
+                out.write("".join(lines))
+                out.flush()
+                lines.clear()
+            deadline += period
+            while deadline <= woke:
+                deadline += period
+        out.write("".join(lines))
+        out.flush()
+    except BrokenPipeError:   # the reader is gone: nothing to report to
+        pass
     return 0
 
 

@@ -9,8 +9,7 @@ else; the parent keeps everything else (learner, episode manager, run store,
 progress, plots) and exchanges **one episode at a time** with it, never one
 tick::
 
-    spec = SessionSpec("can", {"channel": "can0"}, "wamctl.tasks.ballcup.episode:make_runner",
-                       config={...})
+    spec = SessionSpec("can", {"channel": "can0"}, "wamctl.tasks:make_runner", config={...})
     with RealtimeRunner(spec) as runner:          # start-up (CAN, zeroing) once
         result = runner.run_episode(params)       # an EpisodeResult, as in-process
 
@@ -20,29 +19,61 @@ the real runner as ``function(backend, config)`` from the picklable recipe
 ``("package.module:function", config)`` with the open backend, and the
 parent cannot tell the difference but for what it adds to each result's
 ``info``: ``host_probe`` (the independent probe's figures for that episode's
-window, :mod:`wamctl.probe`) and, in every fault record of the episode, the
-fault's ``cause`` (``"host"`` if the probe was held up at that moment too,
-``"ours"`` if not; :func:`wamctl.attribution.attribute`). A runner's operator
-messages (``notify(text)``, passed to the factory if it takes ``notify``)
-cross the pipe at once and are shown by the parent; runners call it between
-loop runs, never from a tick.
+window, :mod:`wamctl.probestream`) and, in every fault record of the episode,
+the fault's ``cause`` (``"host"`` if the probe was held up at that moment too,
+``"ours"`` if not; :func:`wamctl.attribution.attribute`). Other methods of the
+runner are reached the same way (``runner.positive_rewards(r)``). A runner's
+operator messages (``notify(text)``, passed to the factory if it takes
+``notify``) cross the pipe at once and are shown by the parent; runners call
+it between loop runs, never from a tick. :func:`episode_runner` chooses
+between this and an in-process runner for a run's configuration.
+
+One probe per session
+---------------------
+The host probe starts with the session and runs until it ends
+(:class:`~wamctl.probestream.SessionProbe`); each call's window is cut out of
+its stream, so a call costs no probe start-up (cyclictest aligns to a full
+second: up to 1.1 s each time otherwise). Faults are attributed against the
+probe's late wake-ups since the previous call ended, so a fault of the hold
+between episodes (below) is attributed too.
+
+Between episodes
+----------------
+When a call returns with the backend still active, the child does not leave
+the arm on its last torque: it holds the pose (:mod:`wamctl.standby`: the
+loop, gravity + PD about the pose where the episode ended, starting from the
+torque in force) until the parent asks for the next call. The parent sets one
+integer of shared memory (:data:`HB_REQUEST`) before it sends a request; the
+hold reads it after every tick (no system call) and ends cleanly, so the next
+episode starts from the hold's last command. A fault in the hold (a stall,
+a CAN fault) stops the arm as in any run and is reported with the next result
+(``info["standby_faults"]``, attributed) and to the operator at once.
 
 When the child dies
 -------------------
 The child publishes a heartbeat in shared memory (:func:`wamctl.loop.set_heartbeat`:
 "a loop is running" and the start of its last tick). A watcher thread of the
-parent wakes on the child's exit at once (``Process.sentinel``), or finds a
-running loop whose last tick is older than ``hang_timeout`` (twice the
-longest stale command the stall policy ever rides through, confirmed over two polls
-so that a stall of the whole host is not mistaken for a hang) and kills it.
-Either way it engages the backend's fail-safe (:meth:`wamctl.backend.Backend.failsafe`,
+parent (SCHED_FIFO where permitted, the parent's GIL switch interval
+shortened to :data:`PARENT_SWITCH_INTERVAL` while the session runs) wakes on
+the child's exit at once (``Process.sentinel``) or its ``PF_EXITING`` flag,
+or finds a running loop whose last tick is older than ``hang_timeout``
+(twice the longest stale command the stall policy rides through) and asks the
+kernel why (:mod:`wamctl.proctask`): asleep in a tick, or running our code
+without ticking, is a hang, and the child is killed; runnable but not given the
+CPU is the host's stall, which the child's own stall policy ends in its next
+tick, so it is waited for up to :data:`STARVED_LIMIT`. Either way the parent
+then engages the backend's fail-safe (:meth:`wamctl.backend.Backend.failsafe`,
 opened before the child started: on the WAM a bus handle of the parent's
 own that idles every puck), and the next call raises
-:class:`LoopProcessError` saying what happened and what was done.
+:class:`LoopProcessError` saying what happened and what was done. If the
+parent dies, the child gets SIGINT (``PR_SET_PDEATHSIG``): its loop stops the
+arm as on Ctrl-C and the child closes its backend.
 """
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import ctypes.util
 import gc
 import importlib
 import inspect
@@ -51,38 +82,56 @@ import multiprocessing as mp
 import multiprocessing.connection as mpc
 import os
 import signal
+import sys
 import threading
 import time
 import traceback
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from . import rt
-from .attribution import annotate
+from .attribution import annotate, attribute_faults
 from .backend import FailSafe, open_failsafe
 from .errors import BackendError, SafetyFault, WamError
 from .loop import HB_ARMED, HB_TICK_NS
-from .probe import HostProbe, ProbeReport, probe_priority
+from .probe import ProbeReport, probe_priority
+from .proctask import Task
 from .stall import MAX_STALE
 
 log = logging.getLogger(__name__)
 
 #: How long the child may take to start (imports, models, CAN start-up and zeroing) [s].
 STARTUP_TIMEOUT = 300.0
-#: A running loop whose last tick is older than this is hung [s]: twice the
+#: A running loop whose last tick is older than this is suspected [s]: twice the
 #: longest a command is ever let go stale (the child stops the arm itself before).
 HANG_TIMEOUT = 2 * MAX_STALE
-#: ... when still so after this much more of the parent's own run time [s]
-#: (a stall of the whole host freezes both; the child ticks first when it ends).
+#: ... and judged after this much more of the parent's own run time [s] (a stall of
+#: the whole host freezes both; the child ticks first when it ends).
 HANG_CONFIRM = 0.01
+#: A suspected child that ran on a CPU for at least this fraction of the time it was
+#: watched is spinning (running our code without ticking).
+SPIN_FRACTION = 0.5
+#: A child kept from its CPU (the host's stall) is waited for up to this long after
+#: its last tick [s]; beyond, the parent kills it and makes the arm safe itself.
+STARVED_LIMIT = 0.25
 #: The watcher's poll while a loop runs [s] (between runs: ``IDLE_POLL``).
 WATCH_POLL = 0.002
 IDLE_POLL = 0.02
 #: How long the parent waits for the child after Ctrl-C (its damping stop) or close [s].
 EXIT_TIMEOUT = 15.0
+#: The parent's GIL switch interval while a session runs [s]: the watcher must not wait
+#: CPython's 5 ms for the GIL while the learner computes.
+PARENT_SWITCH_INTERVAL = 1e-3
+#: Heartbeat slots besides the loop's (:data:`wamctl.loop.HB_ARMED`, :data:`~wamctl.loop.HB_TICK_NS`):
+#: the child sets ``HB_CLOSED`` last, once its backend is closed (a clean exit); the parent
+#: sets ``HB_REQUEST`` before it sends a request (the hold between episodes ends on it).
+HB_CLOSED, HB_REQUEST = 2, 3
+HEARTBEAT_SLOTS = 4
+#: ``prctl(PR_SET_PDEATHSIG, ...)``.
+_PR_SET_PDEATHSIG = 1
 
 
 class LoopProcessError(BackendError):
@@ -127,9 +176,11 @@ class SessionSpec:
     switch_interval : float
         GIL switch interval of the child [s].
     probe : str or None
-        Host probe beside every episode (:class:`wamctl.probe.HostProbe` ``tool``), None: none.
+        Host probe beside the session (:class:`wamctl.probestream.SessionProbe` ``tool``), None: none.
     hang_timeout : float
         See :data:`HANG_TIMEOUT` [s].
+    standby : bool
+        Hold the arm between calls (:mod:`wamctl.standby`).
     """
 
     backend: str
@@ -140,6 +191,7 @@ class SessionSpec:
     switch_interval: float = rt.SWITCH_INTERVAL
     probe: str | None = "auto"
     hang_timeout: float = HANG_TIMEOUT
+    standby: bool = True
 
     def __post_init__(self) -> None:
         if ":" not in self.runner:
@@ -164,6 +216,14 @@ def resolve(recipe: str) -> Callable[..., Any]:
         raise BackendError(f"cannot load {recipe!r}: {err}") from err
 
 
+def build_runner(recipe: str, backend: Any, config: dict[str, Any],
+                 notify: Callable[[str], None] | None) -> Any:
+    """``recipe(backend, config[, notify=notify])``: a runner factory called as the child calls it."""
+    factory = resolve(recipe)
+    takes_notify = "notify" in inspect.signature(factory).parameters
+    return factory(backend, dict(config), **({"notify": notify} if takes_notify else {}))
+
+
 # -- the child ------------------------------------------------------------------------------------
 def _pack_error(err: BaseException) -> tuple[Any, ...]:
     """An exception as a message the parent can rebuild (a SafetyFault keeps its record)."""
@@ -179,29 +239,36 @@ def _pack_error(err: BaseException) -> tuple[Any, ...]:
         return ("error", WamError(f"{type(err).__name__}: {err}"), tb)
 
 
-#: Slot of the heartbeat the child sets last, once its backend is closed (a clean exit).
-HB_CLOSED = 2
+def _die_with_parent() -> None:
+    """SIGINT when the parent dies: the loop then stops the arm as on Ctrl-C (Linux only)."""
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGINT, 0, 0, 0)
 
 
 def _child_main(conn: Any, spec: SessionSpec, beat_buffer: Any) -> None:
     # imported here: the parent's import of this module stays light
-    from . import loop
+    from . import loop, standby
     from .backend import create_backend
 
+    _die_with_parent()
     beat = np.frombuffer(beat_buffer, dtype=np.int64)
     loop.set_heartbeat(beat)
 
     def notify(text: str) -> None:
         conn.send(("notify", str(text)))
 
-    backend = runner = None
+    def requested() -> bool:
+        return bool(beat[HB_REQUEST])
+
+    backend = runner = hold_loop = None
     try:
         try:
             backend = create_backend(spec.backend, **spec.backend_options)
             backend.open()
-            factory = resolve(spec.runner)
-            takes_notify = "notify" in inspect.signature(factory).parameters
-            runner = factory(backend, dict(spec.config), **({"notify": notify} if takes_notify else {}))
+            runner = build_runner(spec.runner, backend, spec.config, notify)
+            if spec.standby and not backend.lockstep:
+                hold_loop = loop.ControlLoop(backend)
             gc.collect()
             grant = rt.request_realtime(spec.priority, switch_interval=spec.switch_interval)
             info = {"pid": mp.current_process().pid, "realtime": grant.as_dict(),
@@ -211,7 +278,12 @@ def _child_main(conn: Any, spec: SessionSpec, beat_buffer: Any) -> None:
             return
         conn.send(("ready", info))
         while True:
+            if hold_loop is not None:
+                fault = standby.hold(hold_loop, requested)
+                if fault is not None:
+                    conn.send(("standby", fault.as_dict()))
             message = conn.recv()
+            beat[HB_REQUEST] = 0
             if message[0] == "close":
                 break
             _, method, args, kwargs = message
@@ -242,40 +314,19 @@ def _child_main(conn: Any, spec: SessionSpec, beat_buffer: Any) -> None:
 
 
 # -- the parent ------------------------------------------------------------------------------------
-#: ``PF_EXITING`` in the kernel's task flags (``/proc/PID/stat`` field 9): the task is dying.
-_PF_EXITING = 0x4
-
-
-def _open_stat(pid: int) -> int | None:
-    try:
-        return os.open(f"/proc/{pid}/stat", os.O_RDONLY)
-    except OSError:
-        return None
-
-
-def exiting(stat_fd: int | None) -> bool:
-    """True once the process whose ``/proc/PID/stat`` is open as ``stat_fd`` is dying
-    (``PF_EXITING``, or a zombie) or gone; False where it cannot be told (no procfs)."""
-    if stat_fd is None:
-        return False
-    try:
-        text = os.pread(stat_fd, 1024, 0).decode()
-    except OSError:    # ESRCH: the process is gone
-        return True
-    fields = text[text.rindex(")") + 2:].split()
-    return fields[0] in ("Z", "X") or bool(int(fields[6]) & _PF_EXITING)
-
-
 def _wait_exiting(proc: Any, timeout: float = 1.0) -> None:
     """Until the killed ``proc`` can no longer run user code (or ``timeout``)."""
-    stat = _open_stat(proc.pid)
     deadline = time.monotonic() + timeout
-    try:
-        while proc.is_alive() and not exiting(stat) and time.monotonic() < deadline:
+    with Task(proc.pid) as task:
+        while proc.is_alive() and not task.exiting() and time.monotonic() < deadline:
             time.sleep(0.0002)
-    finally:
-        if stat is not None:
-            os.close(stat)
+
+
+def _watcher_realtime(priority: int) -> None:
+    """Let the calling (watcher) thread run SCHED_FIFO just below the loop, where permitted."""
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(max(1, priority - 1)))
+
 
 class RealtimeRunner:
     """The parent's handle on a real-time child: an episode runner, a context manager.
@@ -295,6 +346,8 @@ class RealtimeRunner:
         :class:`~wamctl.rt.RealtimeGrant`), ``threads``, ``backend``.
     last_probe : ProbeReport or None
         The host probe's report of the last call.
+    standby_faults : list of dict
+        Faults of the hold between calls (attributed), oldest first.
     failsafe_engaged_ns : int or None
         When the fail-safe finished engaging (``time.monotonic_ns``), if it did.
     """
@@ -304,19 +357,24 @@ class RealtimeRunner:
         self.spec = spec
         self.notify = notify if notify is not None else (lambda text: log.warning("%s", text))
         self._ctx: Any = mp.get_context(context)
-        self._beat_buffer = self._ctx.RawArray("q", 3)
+        self._beat_buffer = self._ctx.RawArray("q", HEARTBEAT_SLOTS)
         self._beat = np.frombuffer(self._beat_buffer, dtype=np.int64)
         self._proc: Any = None
         self._conn: Any = None
         self._failsafe: FailSafe | None = None
+        self._probe: Any = None
+        self._probe_since = 0
         self._lock = threading.Lock()
         self._death: LoopProcessError | None = None
         self._dead = threading.Event()
         self._closing = False
         self._watcher: threading.Thread | None = None
         self._wake_r, self._wake_w = os.pipe()   # the watcher wakes a waiting caller
+        self._switch_interval: float | None = None
         self.ready: dict[str, Any] = {}
         self.last_probe: ProbeReport | None = None
+        self.standby_faults: list[dict[str, Any]] = []
+        self._pending_standby: list[dict[str, Any]] = []
         self.failsafe_engaged_ns: int | None = None
 
     # -- life cycle --------------------------------------------------------------------------------
@@ -325,10 +383,16 @@ class RealtimeRunner:
         return None if self._proc is None else int(self._proc.pid)
 
     def start(self) -> RealtimeRunner:
-        """Open the fail-safe, start the child and wait until its runner is built."""
+        """Open the fail-safe and the host probe, start the child and wait until its runner is built."""
         if self._proc is not None:
             return self
         self._failsafe = open_failsafe(self.spec.backend, **self.spec.backend_options)
+        if self.spec.probe is not None:
+            from .probestream import SessionProbe
+
+            self._probe = SessionProbe(self.spec.period, probe_priority(self.spec.priority),
+                                       self.spec.probe).start()
+        self._probe_since = time.monotonic_ns()
         parent, child = self._ctx.Pipe(duplex=True)
         self._proc = self._ctx.Process(target=_child_main, args=(child, self.spec, self._beat_buffer),
                                        name="wamctl-loop", daemon=True)
@@ -336,9 +400,14 @@ class RealtimeRunner:
             self._proc.start()
         except BaseException:
             self._failsafe.close()
+            if self._probe is not None:
+                self._probe.stop()
             raise
         child.close()
         self._conn = parent
+        if sys.getswitchinterval() > PARENT_SWITCH_INTERVAL:
+            self._switch_interval = sys.getswitchinterval()
+            sys.setswitchinterval(PARENT_SWITCH_INTERVAL)
         self._watcher = threading.Thread(target=self._watch, name="wamctl-loop-watcher", daemon=True)
         self._watcher.start()
         try:
@@ -362,6 +431,7 @@ class RealtimeRunner:
         proc = self._proc
         try:
             if not self._dead.is_set():
+                self._beat[HB_REQUEST] = 1   # ends the hold between episodes
                 with contextlib.suppress(OSError, ValueError):
                     self._conn.send(("close",))
                 proc.join(EXIT_TIMEOUT)
@@ -382,6 +452,11 @@ class RealtimeRunner:
                 self._conn.close()
             if self._failsafe is not None:
                 self._failsafe.close()
+            if self._probe is not None:
+                self._probe.stop()
+            if self._switch_interval is not None:
+                sys.setswitchinterval(self._switch_interval)
+                self._switch_interval = None
             self._proc = None
             for fd in (self._wake_r, self._wake_w):
                 with contextlib.suppress(OSError):
@@ -396,14 +471,20 @@ class RealtimeRunner:
     # -- calls --------------------------------------------------------------------------------------
     def run_episode(self, params: np.ndarray, **kwargs: Any) -> Any:
         """One episode in the child: ``runner.run_episode(params, **kwargs)``, with the
-        host probe beside it and every fault in the result's ``info`` attributed."""
+        host probe's figures for its window and every fault in the result's ``info`` attributed."""
         return self.call("run_episode", np.asarray(params, dtype=float), **kwargs)
+
+    def __getattr__(self, name: str) -> Callable[..., Any]:
+        """Any other public method of the child's runner, called there (no probe window)."""
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return lambda *args, **kwargs: self.call(name, *args, probe=False, **kwargs)
 
     def call(self, method: str, *args: Any, probe: bool = True, **kwargs: Any) -> Any:
         """``runner.method(*args, **kwargs)`` in the child (picklable in and out).
 
-        With ``probe`` the host probe covers the call and its figures are added
-        to the result's ``info`` (if it has one).
+        With ``probe`` the call is a window of the host probe: its figures go into
+        the result's ``info`` (if it has one), with a cause for every fault there.
 
         Raises
         ------
@@ -415,11 +496,13 @@ class RealtimeRunner:
         if self._proc is None:
             raise BackendError("the real-time session is not started (use it as a context manager)")
         self._raise_if_dead()
-        host = HostProbe(self.spec.period, probe_priority(self.spec.priority), self.spec.probe) \
-            if probe and self.spec.probe is not None else None
-        if host is not None:
-            host.start()
+        windowed = probe and self._probe is not None
+        start = time.monotonic_ns()
+        if windowed:
+            self._probe.open(start)
+        report = None
         try:
+            self._beat[HB_REQUEST] = 1
             try:
                 self._conn.send(("call", method, args, kwargs))
             except (OSError, ValueError):
@@ -427,11 +510,29 @@ class RealtimeRunner:
                 self._raise_if_dead()
             result = self._wait("result", None)
         finally:
-            report = host.stop() if host is not None else None
-            self.last_probe = report
+            end = time.monotonic_ns()
+            if windowed:
+                report = self._probe.window(end)
+                self.last_probe = report
+        standby, self._pending_standby = self._pending_standby, []
         if report is not None:
-            annotate(result, report)
+            gap = self._probe.since(self._probe_since, end)
+            annotate(result, report, gap)
+            self._probe_since = end
+            self._probe.forget(end - round(2 * self.spec.period * 1e9))
+        info = getattr(result, "info", None)
+        if standby and isinstance(info, dict):
+            info["standby_faults"] = standby
         return result
+
+    def _on_standby(self, fault: dict[str, Any]) -> None:
+        """A fault of the hold between calls: attribute it, keep it, tell the operator."""
+        if self._probe is not None:
+            attribute_faults([fault], self._probe.since(self._probe_since, time.monotonic_ns()))
+        self.standby_faults.append(fault)
+        self._pending_standby.append(fault)
+        cause = f" (cause: {fault['cause']})" if "cause" in fault else ""
+        self.notify(f"between episodes, the hold of the arm stopped: {fault['message']}{cause}")
 
     # -- waiting, watching ---------------------------------------------------------------------------
     def _wait(self, kind: str, timeout: float | None) -> Any:
@@ -458,6 +559,9 @@ class RealtimeRunner:
                         self._raise_if_dead()
                     if message[0] == "notify":
                         self.notify(message[1])
+                        continue
+                    if message[0] == "standby":
+                        self._on_standby(message[1])
                         continue
                     if message[0] == kind:
                         if interrupted is not None:
@@ -492,18 +596,18 @@ class RealtimeRunner:
         A process with locked memory takes long to die: the kernel frees its
         pages before it closes its files, so ``Process.sentinel`` fires 100-190 ms
         after ``kill -9`` (measured here for a 260-560 MB child). The watcher
-        therefore also polls the child's ``PF_EXITING`` flag (:func:`exiting`),
-        set as soon as the kill is delivered, when user code can no longer run.
+        therefore also polls the child's ``PF_EXITING`` flag, set as soon as the
+        kill is delivered, when user code can no longer run.
         """
+        _watcher_realtime(self.spec.priority)
         proc, beat = self._proc, self._beat
         hang_ns = round(self.spec.hang_timeout * 1e9)
-        suspect: tuple[int, int] | None = None   # (last tick seen, when first seen stale)
-        stat = _open_stat(proc.pid)
-        try:
+        suspect: tuple[int, int, int | None] | None = None   # (last tick, first seen stale, CPU time then)
+        with Task(proc.pid) as task:
             while not self._dead.is_set():
                 armed = bool(beat[HB_ARMED])
                 gone = bool(mpc.wait([proc.sentinel], WATCH_POLL if armed else IDLE_POLL))
-                if gone or exiting(stat):
+                if gone or task.exiting():
                     if not self._closing:
                         self._on_death("died")
                     return
@@ -514,14 +618,28 @@ class RealtimeRunner:
                 if now - last <= hang_ns:
                     suspect = None
                 elif suspect is None or suspect[0] != last:
-                    suspect = (last, now)
+                    suspect = (last, now, task.cpu_ns())
                 elif now - suspect[1] >= HANG_CONFIRM * 1e9:
-                    self._on_death(f"stopped ticking for {(now - last) / 1e6:.1f} ms while its loop ran "
-                                   f"(limit {self.spec.hang_timeout * 1e3:.0f} ms)", kill=True)
-                    return
-        finally:
-            if stat is not None:
-                os.close(stat)
+                    verdict = self._judge(task, suspect, now)
+                    if verdict:
+                        self._on_death(f"stopped ticking for {(now - last) / 1e6:.1f} ms while its loop ran "
+                                       f"({verdict})", kill=True)
+                        return
+
+    def _judge(self, task: Task, suspect: tuple[int, int, int | None], now: int) -> str:
+        """Why a loop stopped ticking, or "" if the host keeps it off its CPU (wait on)."""
+        state = task.state()
+        limit = f"limit {self.spec.hang_timeout * 1e3:.0f} ms"
+        if state != "R":
+            return f"asleep in a tick, state {state}; {limit}"
+        cpu = task.cpu_ns()
+        watched = now - suspect[1]
+        if cpu is None or suspect[2] is None or cpu - suspect[2] >= SPIN_FRACTION * watched:
+            return f"running without ticking; {limit}"
+        if now - suspect[0] >= STARVED_LIMIT * 1e9:
+            return (f"runnable but kept off its CPU by the host for longer than {STARVED_LIMIT * 1e3:.0f} ms, "
+                    f"the arm on a stale torque all that time")
+        return ""
 
     def _on_death(self, how: str, *, kill: bool = False) -> None:
         """Once: kill the child if asked, engage the fail-safe as soon as it can no longer
@@ -569,3 +687,45 @@ class RealtimeRunner:
     def _raise_if_dead(self) -> None:
         if self._death is not None:
             raise self._death
+
+
+# -- which runner for a run ---------------------------------------------------------------------------
+def in_lockstep(backend: str, options: dict[str, Any]) -> bool:
+    """True for a backend that runs in lockstep (the simulation without ``realtime``):
+    its episodes run in the caller's process, as fast as the CPU allows."""
+    return backend == "sim" and not options.get("realtime", False)
+
+
+@contextlib.contextmanager
+def episode_runner(config: dict[str, Any], notify: Callable[[str], None] | None = None, *,
+                   factory: str = "wamctl.tasks:make_runner", realtime: bool | None = None,
+                   on_backend: Callable[[Any], None] | None = None, **session: Any) -> Iterator[Any]:
+    """The episode runner of a run's configuration, opened and closed around the ``with`` body.
+
+    ``config["backend"]`` (``{"name": ..., **options}``, or None for a task that
+    needs no robot) names the backend and ``factory(backend, config[, notify])``
+    builds the runner (the task's, :func:`wamctl.tasks.make_runner`). A lockstep
+    backend (:func:`in_lockstep`) or none runs in this process (``on_backend`` is
+    then called with the opened backend, e.g. to open the simulator's viewer);
+    any wall-clock backend runs in a :class:`RealtimeRunner` child (CAN start-up
+    once), with ``session`` as further :class:`SessionSpec` fields (``priority``,
+    ``probe``). ``realtime`` forces the choice (True: a child even for lockstep).
+    """
+    spec = config.get("backend")
+    if spec is None:
+        yield build_runner(factory, None, config, notify)
+        return
+    options = dict(spec)
+    name = options.pop("name")
+    child = realtime if realtime is not None else not in_lockstep(name, options)
+    if child:
+        with RealtimeRunner(SessionSpec(name, options, factory, dict(config), **session), notify=notify) as runner:
+            yield runner
+        return
+    from .backend import create_backend
+
+    backend = create_backend(name, **options)
+    with backend:
+        if on_backend is not None:
+            on_backend(backend)
+        yield build_runner(factory, backend, config, notify)

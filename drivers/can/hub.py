@@ -21,6 +21,7 @@ The protocol (socketcand's ASCII protocol, the subset python-can 4.6 speaks)
     hub -> client   < hi >                          on connect
     client -> hub   < open CHANNEL >                -> < ok >   (a bus, made on first use)
     client -> hub   < rawmode >                     -> < ok >   (now on the bus)
+    client -> hub   < bcmmode >                     -> < ok >   (hears nothing again, may still send)
     client -> hub   < send ID DLC B0 B1 ... >       ID 3 hex digits (standard) or
                                                     8 (extended); DLC and bytes hex
     hub -> others   < frame ID SECS.USECS DATA >    DATA contiguous upper-case hex,
@@ -417,6 +418,12 @@ class CanHub:
         elif verb == "rawmode" and client.channel is not None and not client.raw:
             client.raw = True
             client.join_deadline = time.monotonic() + JOIN_GRACE
+            self._queue(client, b"< ok >")
+        elif verb == "bcmmode" and client.channel is not None:
+            # back to the broadcast manager's mode: it hears nothing (no subscriptions here)
+            # but may still send, as socketcand's BCM mode allows
+            client.raw = client.joined = False
+            client.held.clear()
             self._queue(client, b"< ok >")
         elif verb == "echo":
             self._queue(client, b"< echo >")

@@ -416,6 +416,7 @@ class MujocoBackend(Backend):
         if self._lifecycle is Lifecycle.CLOSED:
             raise LifecycleError("sim: reset() before open()")
         self.fault = self._unstable = None
+        self.held_command = None   # the held torque is dropped: the next run starts from zero
         self._reset_state(q, dq)
         return self._state
 

@@ -9,7 +9,11 @@ faults
     E-stop, Shift-idle, bus-off and a garbage burst (CAN backend against the
     virtual WAM). Each row: detected, ticks from injection to the fault
     (acceptance: <= 2), whether any executed tick is missing from the log
-    (``data_lost``), the operator's message.
+    (``data_lost``), the operator's message. The row ``loop_killed_can``
+    sends ``kill -9`` to the real-time loop process in the middle of a CAN
+    motion (the emulator and the bus in processes of their own) and reports
+    ``latency_ms``, kill to every puck IDLE on the emulator, each trial
+    (acceptance: <= 10 ms; :mod:`wamctl.campaign.loop_kill`).
 fuzz
     ``--fuzz-frames`` random and malformed frames into the CAN receive path
     (crashes, and whether every frame was counted in the statistics), plus
@@ -70,12 +74,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _faults(err: Console) -> list[dict[str, Any]]:
-    from ..campaign import can_faults, loop_faults
+    from ..campaign import can_faults, loop_faults, loop_kill
     from ..dynamics import ArmDynamics
 
     dynamics = ArmDynamics()
     rows = []
-    for scenario in (*loop_faults.SCENARIOS, *can_faults.SCENARIOS):
+    for scenario in (*loop_faults.SCENARIOS, *can_faults.SCENARIOS, *loop_kill.SCENARIOS):
         outcome = scenario(dynamics)
         rows.append(outcome.as_dict())
         err.print(f"  {outcome.name}: " + (f"skipped ({outcome.skipped})" if outcome.skipped else
@@ -147,6 +151,9 @@ def acceptance(report: dict[str, Any], frames: int, trials: int) -> dict[str, bo
         out["every_fault_detected_within_2_ticks"] = bool(rows) and all(r["passed"] for r in rows)
         out["no_fault_row_skipped"] = all(not r.get("skipped") for r in report["faults"])
         out["no_data_lost"] = bool(rows) and not any(r["data_lost"] for r in rows)
+        killed = [r for r in rows if r.get("latency_target_ms") is not None]
+        if killed:
+            out["loop_killed_pucks_idle_within_10ms"] = all(r["passed"] for r in killed)
     fuzz = report.get("fuzz")
     if fuzz is not None:
         ran = fuzz.get("crashes") is not None
@@ -189,6 +196,9 @@ def _tables(console: Console, report: dict[str, Any]) -> None:
                           "-" if r["data_lost"] is None else ("YES" if r["data_lost"] else "no"))
             if r["skipped"] or r["problems"]:
                 notes.append(f"{r['name']}: {r['skipped'] or '; '.join(r['problems'])}")
+            if r.get("latency_ms"):
+                notes.append(f"{r['name']}: kill -> pucks IDLE " + ", ".join(f"{v:.2f}" for v in r["latency_ms"])
+                             + f" ms (target {r['latency_target_ms']:g} ms)")
             for message in r.get("preempted") or []:
                 notes.append(f"{r['name']}: run again, a fault came before the injection: {message}")
         console.print(table)

@@ -75,6 +75,14 @@ class FaultOutcome:
         shared host stalled the rig: the loop rightly stopped the arm, but the
         injected fault was never tested); the row was run again
         (:func:`with_retries`).
+    latency_ms : list of float or None
+        A row judged in milliseconds rather than ticks (the fail-safe after a
+        kill -9): each trial's time from the injection to the arm made safe [ms].
+    latency_target_ms : float or None
+        Its bound: the row passes when every trial is within it (instead of
+        :data:`MAX_TICKS_TO_DETECT`).
+    details : dict or None
+        What else the row measured.
     """
 
     name: str
@@ -88,6 +96,9 @@ class FaultOutcome:
     skipped: str | None = None
     problems: list[str] | None = None
     preempted: list[str] | None = None
+    latency_ms: list[float] | None = None
+    latency_target_ms: float | None = None
+    details: dict[str, Any] | None = None
 
     @property
     def attempts(self) -> int:
@@ -95,10 +106,12 @@ class FaultOutcome:
 
     @property
     def passed(self) -> bool:
-        return bool(self.detected and self.ticks_to_detect is not None
-                    and 0 <= self.ticks_to_detect <= MAX_TICKS_TO_DETECT
-                    and self.data_lost is False and self.stopped and self.exit_code
-                    and not self.problems)
+        if self.latency_target_ms is not None:
+            in_time = bool(self.latency_ms) and max(self.latency_ms or [math.inf]) <= self.latency_target_ms
+        else:
+            in_time = self.ticks_to_detect is not None and 0 <= self.ticks_to_detect <= MAX_TICKS_TO_DETECT
+        return bool(self.detected and in_time and self.data_lost is False and self.stopped
+                    and self.exit_code and not self.problems)
 
     def as_dict(self) -> dict[str, Any]:
         out = asdict(self)

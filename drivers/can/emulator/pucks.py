@@ -31,6 +31,7 @@ from __future__ import annotations
 import enum
 import functools
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, NamedTuple
@@ -216,8 +217,11 @@ class Outgoing(NamedTuple):
 class Event(NamedTuple):
     """Something worth a line in the emulator's log."""
 
-    kind: str          # "pendant", "fell_idle", "ignored", "wake", "zeroed", "torque_fault", "activated"
+    kind: str          # "pendant", "fell_idle", "ignored", "wake", "zeroed", "torque_fault", "activated",
+    #                    "pucks_idle" (a host's SET MODE = IDLE took the last puck out of TORQUE)
     text: str
+    #: when the pucks did it (``time.monotonic()`` [s], the clock of every process on the machine)
+    t: float = 0.0
 
 
 class PuckBoard:
@@ -266,7 +270,7 @@ class PuckBoard:
 
     # -- events --------------------------------------------------------------------------
     def _event(self, kind: str, text: str) -> None:
-        self._events.append(Event(kind, text))
+        self._events.append(Event(kind, text, time.monotonic()))
 
     def take_events(self) -> list[Event]:
         """The events since the last call, oldest first."""
@@ -345,13 +349,21 @@ class PuckBoard:
             self.stats.ignored += 1
             return []
         out: list[Outgoing] = []
+        torque = self._in_torque() if message.value is not None else 0
         for node in addressed:
             if message.value is None:
                 out += self._on_get(node, message.prop)
             else:
                 self.stats.property_sets += 1
                 self._on_set(node, message.prop, message.value)
+        if torque and not self._in_torque():
+            self._event("pucks_idle", f"the host set MODE = IDLE: pucks {_nodes_of(sorted(self.pucks))} "
+                                      f"idle, motors braked")
         return out
+
+    def _in_torque(self) -> int:
+        """How many motor pucks drive their motors (TORQUE mode)."""
+        return sum(puck.mode is p.MotorMode.TORQUE for puck in self.pucks.values())
 
     def is_position_request(self, msg: can.Message) -> bool:
         """A GET P to a group (the host's cyclic position request)."""

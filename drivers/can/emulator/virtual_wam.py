@@ -48,6 +48,7 @@ simulated period.
 """
 from __future__ import annotations
 
+import collections
 import heapq
 import itertools
 import logging
@@ -65,7 +66,7 @@ from .. import protocol as p
 from ..ball_udp import BallPositionSender
 from . import faults
 from .physics import ArmPhysics
-from .pucks import Outgoing, PendantButton, PuckBoard, VirtualMotorPuck, VirtualSafetyPuck, WamConfig
+from .pucks import Event, Outgoing, PendantButton, PuckBoard, VirtualMotorPuck, VirtualSafetyPuck, WamConfig
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,8 @@ MIN_ADVANCE = 1e-4
 #: not trusted (the interface gives none, or another clock); "now" is used [s].
 TIMESTAMP_TRUST = 1.0
 PACINGS = ("torque", "clock")
+#: Events the emulator keeps for :meth:`VirtualWam.events`.
+HISTORY = 1000
 
 
 class VirtualWam:
@@ -139,6 +142,8 @@ class VirtualWam:
         self._ball = BallPositionSender(ball_udp) if physics.ball_position() is not None else None
         self._garbage_rng = np.random.default_rng(0)
         self.error: BaseException | None = None
+        #: the last :data:`HISTORY` events, each with its time (``Event.t``, monotonic)
+        self.history: collections.deque[Event] = collections.deque(maxlen=HISTORY)
         self._report()
 
     # -- the pucks, as the tests and the CLI look at them --------------------------------
@@ -221,6 +226,7 @@ class VirtualWam:
     def _report(self) -> None:
         """Log the board's events; the operator's cue is a fall from active to idle."""
         for event in self.board.take_events():
+            self.history.append(event)
             if event.kind == "fell_idle":
                 self._fell_idle_at = time.monotonic()
             elif event.kind == "pendant" and self.board.safety.mode is p.SafetyMode.ESTOP:
@@ -418,6 +424,13 @@ class VirtualWam:
             self._send(msg)
 
     # -- inspection ------------------------------------------------------------------------
+    def events(self, kind: str | None = None) -> list[dict[str, Any]]:
+        """The recent events (of ``kind``), oldest first: ``{"t", "kind", "text"}``
+        (``t``: ``time.monotonic()`` when the pucks did it [s])."""
+        with self._lock:
+            return [{"t": e.t, "kind": e.kind, "text": e.text} for e in self.history
+                    if kind is None or e.kind == kind]
+
     def snapshot(self) -> dict[str, Any]:
         """The emulator's state for displays and tests."""
         with self._lock:

@@ -16,9 +16,9 @@ from __future__ import annotations
 
 from .backend import CanBackend
 from .bus import open_bus
-from .failsafe import FailsafeReport, idle_wam, idle_wam_on, open_failsafe_bus
+from .failsafe import CanFailSafe, FailsafeReport, idle_wam, idle_wam_on, open_failsafe_bus
 from .link import CanStatistics
 from .options import BusOptions, CanOptions, CycleOptions, StartupOptions
 
-__all__ = ["BusOptions", "CanBackend", "CanOptions", "CanStatistics", "CycleOptions", "FailsafeReport",
+__all__ = ["BusOptions", "CanBackend", "CanFailSafe", "CanOptions", "CanStatistics", "CycleOptions", "FailsafeReport",
            "StartupOptions", "idle_wam", "idle_wam_on", "open_bus", "open_failsafe_bus"]

@@ -445,6 +445,16 @@ class CanBackend(Backend):
         self._trip("torque_beyond_pucks", message, motor)
         self._fail_if_tripped()
 
+    # ------------------------------------------------------- when the loop process dies
+    @classmethod
+    def failsafe(cls, **options: Any) -> Any:
+        """A bus handle of the calling (supervising) process that idles every puck and
+        demotes the safety puck (:class:`~wamctl.drivers.can.host.failsafe.CanFailSafe`),
+        opened now from the same options the backend's process got."""
+        from .failsafe import CanFailSafe
+
+        return CanFailSafe(options)
+
     # ------------------------------------------------------------ capabilities
     def ball_position(self) -> np.ndarray | None:
         """Latest ball position [m] from the UDP stream (see :mod:`wamctl.drivers.can.ball_udp`),

@@ -97,8 +97,10 @@ class RateLimit(logging.Filter):
 
 #: python-can's socketcand client logs each reconnect attempt, without a pause.
 _SOCKETCAND_LOGGER = "can.interfaces.socketcand.socketcand"
-#: ... and a warning whenever a TCP read ends inside a message, which a stream does.
-_SOCKETCAND_NORMAL = ("Got incomplete message",)
+#: ... and a warning whenever a TCP read ends inside a message, which a stream does, and
+#: for the server's ``< ok >`` to a mode switch (the fail-safe handle's, see failsafe.py).
+_SOCKETCAND_NORMAL = ("Got incomplete message", "Could not parse ascii message: < ok >",
+                      "Invalid Frame: < ok >")
 
 
 class _SocketcandLog(RateLimit):

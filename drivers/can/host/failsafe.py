@@ -25,11 +25,25 @@ because three facts hold for every firmware the driver knows (libbarrett
 
 The pucks' IDLE goes out first, before anything is read. Nothing here raises
 for a dead bus: the report says what was sent and what failed.
+
+A handle kept open (:class:`CanFailSafe`, the CAN backend's
+:meth:`~wamctl.backend.Backend.failsafe`) must neither hold up the bus nor
+fill with frames nobody reads while it waits, for hours, for a loop process
+to die. Where the kernel filters (``socketcan``: ``CAN_RAW_FILTER``), it
+hears only the safety puck's property replies. A ``socketcand`` server (``wamctl
+hub``, or socketcand bridging a real bus) sends every frame to a client in raw
+mode, so the handle is switched to socketcand's broadcast-manager mode
+(``< bcmmode >``), in which it hears nothing it has not subscribed to but may
+still ``< send >``; it goes back to raw mode (``< rawmode >``) only after the
+pucks' IDLE is out, to read the safety puck's MODE. python-can's in-process
+``virtual`` bus queues every frame for every handle without bound, and other
+interfaces may filter in software only: there the fail-safe opens its handle
+when it engages (on ``virtual``, a few µs).
 """
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -85,7 +99,8 @@ def open_failsafe_bus(settings: Mapping[str, Any] | BusOptions) -> can.BusABC:
     return bus
 
 
-def idle_wam(bus: can.BusABC, *, safety_timeout: float = SAFETY_REPLY_TIMEOUT) -> FailsafeReport:
+def idle_wam(bus: can.BusABC, *, safety_timeout: float = SAFETY_REPLY_TIMEOUT,
+             listen: Callable[[], None] | None = None) -> FailsafeReport:
     """Put every motor puck in IDLE, then demote an active safety puck to Shift-idle.
 
     Parameters
@@ -95,6 +110,9 @@ def idle_wam(bus: can.BusABC, *, safety_timeout: float = SAFETY_REPLY_TIMEOUT) -
     safety_timeout : float
         How long to wait for the safety puck's MODE [s]; without an answer the
         demotion is sent anyway (an active arm must not stay active).
+    listen : callable, optional
+        Called after the pucks' IDLE went out, before the MODE query (a muted
+        socketcand handle goes back to raw mode here).
     """
     report = FailsafeReport(started=time.monotonic())
 
@@ -111,6 +129,11 @@ def idle_wam(bus: can.BusABC, *, safety_timeout: float = SAFETY_REPLY_TIMEOUT) -
     for group in IDLE_GROUPS:
         send(p.encode_id(p.HOST_ID, group, to_group=True), p.encode_set(MODE_PROPERTY, p.MotorMode.IDLE))
     report.pucks_idled = time.monotonic()
+    if listen is not None:
+        try:
+            listen()
+        except (can.CanError, OSError) as err:
+            report.failures.append(f"listening for the safety puck: {err}")
     send(p.encode_id(p.HOST_ID, p.SAFETY_PUCK_ID), p.encode_get(MODE_PROPERTY))
     mode = _safety_mode(bus, report.pucks_idled + safety_timeout)
     report.safety_mode = None if mode is None else mode.name
@@ -148,3 +171,70 @@ def idle_wam_on(settings: Mapping[str, Any] | BusOptions, **kwargs: Any) -> Fail
         return idle_wam(bus, **kwargs)
     finally:
         bus.shutdown()
+
+
+class CanFailSafe:
+    """The CAN backend's fail-safe: a bus handle of the supervising process's own that
+    idles the WAM when the process driving it dies (:meth:`wamctl.backend.Backend.failsafe`).
+
+    Parameters
+    ----------
+    settings : mapping
+        The CAN backend's flat options, as its child process got them (only the
+        bus names are used; python-can's configuration fills in the rest, in the
+        same precedence as for the backend).
+
+    The handle is opened here (so :meth:`engage` is quick) and kept quiet while
+    it waits (see the module docstring).
+    """
+
+    def __init__(self, settings: Mapping[str, Any]) -> None:
+        from .bus import resolve
+
+        self.options = _bus_options(settings)
+        self.interface = resolve(self.options).get("interface")
+        self.bus: can.BusABC | None = None
+        self.report: FailsafeReport | None = None
+        if self.interface in ("socketcan", "socketcand"):
+            self.bus = open_failsafe_bus(self.options)
+            if self.interface == "socketcand":
+                self._socketcand("< bcmmode >")   # hear nothing until engaged
+
+    def _socketcand(self, command: str) -> None:
+        assert self.bus is not None
+        send = getattr(self.bus, "_tcp_send", None)   # python-can's SocketCanDaemonBus
+        if callable(send):
+            send(command)
+
+    def engage(self) -> str:
+        """Idle every puck, then demote an active safety puck; a sentence for the operator."""
+        bus = self.bus
+        opened_now = bus is None
+        if bus is None:
+            bus = self.bus = open_failsafe_bus(self.options)
+        listen = (lambda: self._socketcand("< rawmode >")) if self.interface == "socketcand" else None
+        try:
+            report = self.report = idle_wam(bus, listen=listen)
+        finally:
+            if opened_now:
+                self.close()
+        took = 1e3 * ((report.pucks_idled or report.started) - report.started)
+        parts = [f"the parent idled every puck (MODE = IDLE to groups {', '.join(str(int(g)) for g in IDLE_GROUPS)}, "
+                 f"{took:.2f} ms after it began; idle pucks brake the motors, the arm sinks slowly)"]
+        if report.safety_demoted:
+            seen = "active" if report.safety_mode == "ACTIVE" else "not answering"
+            parts.append(f"the safety puck ({seen}) was demoted to Shift-idle: press Shift+Activate "
+                         f"before the arm moves again")
+        elif report.safety_mode is not None:
+            parts.append(f"the safety puck was left in {report.safety_mode}")
+        if report.failures:
+            parts.append("FAILED: " + "; ".join(report.failures) + " - check the arm by hand")
+        return "; ".join(parts)
+
+    def close(self) -> None:
+        bus, self.bus = self.bus, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):
+                pass
