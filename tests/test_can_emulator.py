@@ -3,8 +3,8 @@ the ``emulate`` command, and the ball's UDP stream."""
 from __future__ import annotations
 
 import argparse
-import gc
 import json
+import re
 import socket
 import sys
 import threading
@@ -465,52 +465,43 @@ def test_the_virtual_wam_publishes_the_simulated_ball_to_the_backend():
 
 
 # -- the CLI commands on --backend can ----------------------------------------------------------
-#: Faults that only say this shared host stalled a wall-clock loop (not what is under test).
-TIMING_FAULTS = ("control loop overrun", "'puck_silent'", "'late_reply'", "stall", "did not answer")
+#: The README's options for a software bus between processes on a noisy host.
+NOISY_HOST = ["--reply-timeout", "0.0014", "--max-missed", "5"]
 
-def test_status_and_move_drive_the_emulator_with_backend_can(capsys, monkeypatch):
-    """``wamctl status`` and ``wamctl move`` with ``--backend can`` against ``wamctl emulate``:
-    both ends in this process on one ``virtual`` channel (threads), exactly as the
-    commands build them from their options."""
+
+@pytest.mark.slow
+def test_status_and_move_drive_the_emulator_in_its_own_process_with_backend_can(capsys):
+    """``wamctl status`` and ``wamctl move`` with ``--backend can`` against the virtual WAM
+    in a real-time process of its own (:class:`EmulatorProcess`) over a bus that crosses
+    processes (vcan0, else ``wamctl hub``): the move's loop runs in its own real-time
+    child, as the commands build it from their options. Functional, at 500 Hz on the
+    host's wall clock: an attempt is run again only when the command says the host
+    probe saw the stall that stopped it (``cause: host``), never blindly."""
     from wamctl.cli import main
-    from wamctl.drivers.can.host import options as can_options
+    from wamctl.drivers.can.emulator.process import EmulatorProcess, shared_bus
 
-    # Functional, not timed: two real-time ends share this interpreter (and its
-    # collector) with the rest of the test session, so allow 5 periods (50 ms) per
-    # reply, and run at 100 Hz: a tick that waits for a Python emulator thread takes
-    # a few ms, and a 500 Hz loop whose ticks take longer than its period is stopped
-    # by the loop's overrun policy (wamctl.stall), as it must be.
-    monkeypatch.setattr(can_options, "REPLY_TIMEOUT_FRACTION", 5.0)
-    gc.collect()
-    previous = sys.getswitchinterval()
-    sys.setswitchinterval(1e-4)     # two real-time ends in one interpreter (control-loop.md)
-    channel = f"cli-{uuid.uuid4().hex}"
-    emulator = threading.Thread(target=main, daemon=True, args=(
-        ["emulate", "-i", "virtual", "-c", channel, "--activate", "--zeroed", "--seconds", "15",
-         "--period", "0.01", "--pacing", "torque"],))   # time stands still once move idles the arm
-    emulator.start()
-    can_options = ["--backend", "can", "-i", "virtual", "-c", channel, "--period", "0.01"]
-    try:
-        deadline = time.monotonic() + 5.0
-        while main(["status", *can_options, "--json"]) != 0:   # until the emulator answers
-            assert time.monotonic() < deadline, capsys.readouterr()
-            time.sleep(0.1)
+    with shared_bus() as bus, EmulatorProcess(bus, pose="home", activate=True, auto_activate=0.3) as wam:
+        can_args = ["--backend", "can", "-i", bus["interface"], "-c", bus["channel"], *NOISY_HOST]
+        assert main(["status", *can_args, "--json"]) == 0
         capsys.readouterr()
-        # a wall-clock loop next to a Python emulator thread: on a loaded host a stall can
-        # stop it (overrun, missed replies) as it must; such an attempt is repeated
         for _ in range(3):
-            code = main(["move", "start", *can_options, "--yes"])
+            code = main(["move", "start", *can_args, "--yes"])
             captured = capsys.readouterr()
-            if code == 0 or not any(kind in captured.err for kind in TIMING_FAULTS):
+            if code == 0 or "cause: host" not in captured.err:
                 break
         assert code == 0, captured
-        assert main(["status", *can_options, "--json"]) == 0
+        assert "wall clock" in captured.out and "host probe: late events" in captured.out
+        assert main(["status", *can_args, "--json"]) == 0
         report = json.loads(capsys.readouterr().out)
-    finally:
-        sys.setswitchinterval(previous)
+        idled = wam.events("pucks_idle")
+    # the move reached the start pose; then the command closed the backend, which idled
+    # the pucks, and the arm sank slowly (clock pacing: the emulated arm never stops)
+    error = float(re.search(r"max \|error\| ([0-9.e+-]+) rad", captured.out).group(1))
+    assert error < 5e-3, captured.out
     q = np.array([row["q_rad"] for row in report["joints"]])
-    np.testing.assert_allclose(q, START, atol=5e-3)
+    np.testing.assert_allclose(q, START, atol=0.2)
     assert report["backend"]["backend"] == "can" and report["backend"]["safety_mode"] == "ACTIVE"
+    assert idled, "the move's end idles the pucks (the backend is closed)"
 
 
 # -- the lab assistant who steadies the ball --------------------------------------------------

@@ -232,9 +232,6 @@ def test_the_cli_prints_a_config_python_can_accepts():
 
 
 # ----------------------------------------------------------------------------- end to end
-#: Faults that only say the machine was too slow (for the reply deadline, or the loop's period).
-TIMING_FAULTS = ("'late_reply'", "'puck_silent'", "control loop stalled", "control loop overrun")
-
 
 def _fifo_if_permitted() -> None:
     """preexec_fn: SCHED_FIFO 50 for an emulator child when permitted (the pucks are
@@ -250,10 +247,11 @@ def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
     """``wamctl hub`` + ``wamctl emulate`` + ``wamctl status`` and ``wamctl move start``,
     each its own process, as a user runs them in three terminals.
 
-    On a loaded machine one scheduling stall of a few ms trips the backend's
-    deadline (two missed ticks): such an attempt is retried after the emulated
-    operator's Shift+Activate (the fault demoted the safety puck), any other
-    failure is not.
+    The move's loop runs in its own real-time child. On a loaded machine a scheduling
+    stall of a few ms can trip the backend's deadline (two missed ticks); an attempt is
+    retried (after the emulated operator's Shift+Activate: the fault demoted the safety
+    puck) only when ``wamctl move`` says the host probe saw that stall (``cause: host``),
+    never blindly.
     """
     hub = subprocess.Popen([sys.executable, "-m", "wamctl", "hub", "--port", "0",
                             "--quiet"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
@@ -287,9 +285,8 @@ def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
             move = subprocess.run([sys.executable, "-m", "wamctl", "move", "start", *can_args,
                                    "--yes"], env=env, cwd=tmp_path, capture_output=True,
                                   text=True, timeout=180)
-            if move.returncode == 0:
-                break
-            assert any(kind in move.stderr for kind in TIMING_FAULTS), move.stderr
+            if move.returncode == 0 or "cause: host" not in move.stderr:
+                break   # run again only what the host probe saw as the host's stall
         assert move.returncode == 0, move.stderr
         emulator.stdin.write("quit\n")
         emulator.stdin.flush()

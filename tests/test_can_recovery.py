@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 
 from wamctl import backend as backend_registry
-from wamctl import robot
+from wamctl import movesession, robot
 from wamctl.backend import Lifecycle
 from wamctl.cli import main
-from wamctl.cli import move as move_cli
 from wamctl.drivers.can import CanBackend
 from wamctl.drivers.sim import MujocoBackend
 
@@ -42,7 +41,7 @@ def test_move_from_outside_the_soft_limits_goes_back_inside_slowly_and_says_so(m
     before it turns ("start slower or closer"); the move waits for rest, plans from rest,
     brings J2 inside at a fifth of the speed, then moves to the goal."""
     monkeypatch.setitem(backend_registry.BACKENDS, "sim", (__name__, "SunkArm"))
-    monkeypatch.setattr(move_cli, "REST_WAIT", 0.05)      # lockstep: the arm does not settle by itself
+    monkeypatch.setattr(movesession, "REST_WAIT", 0.05)      # lockstep: the arm does not settle by itself
     assert main(["move", "start", "--backend", "sim"]) == 0, capsys.readouterr()
     captured = capsys.readouterr()
     assert "J2 at +1.970 rad, 0.020 rad outside [-1.950, +1.950]" in captured.err

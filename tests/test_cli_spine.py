@@ -52,25 +52,54 @@ def test_move_to_explicit_joint_angles(capsys):
     assert "max |error|" in capsys.readouterr().out
 
 
-def test_move_on_the_wall_clock(capsys, monkeypatch):
-    """The wall-clock path of `wamctl move` (real-time sim backend, wall clock, stall
-    policy, real-time request) on injected time: one FakeTime drives the loop's clock
-    and the simulation's, so the host's timing cannot decide the outcome."""
+def test_the_wall_clock_move_on_injected_time(capsys, monkeypatch):
+    """What the real-time child of `wamctl move --realtime` runs (the move runner on the
+    real-time sim backend, wall clock, stall policy, the hold between calls) on injected
+    time: one FakeTime drives the loop's clock and the simulation's, so the host's timing
+    cannot decide the outcome."""
+    import argparse
     import types
 
+    from rich.console import Console
+
     import wamctl.clock
+    from wamctl.cli import move as move_cli
     from wamctl.clock import FakeTime
+    from wamctl.drivers.sim import MujocoBackend
     from wamctl.drivers.sim import backend as sim_backend
+    from wamctl.movesession import MoveRunner
 
     fake = FakeTime(start_ns=10**12, read_cost_ns=200)
     monkeypatch.setattr(wamctl.clock, "time", types.SimpleNamespace(
         monotonic_ns=fake.now_ns, sleep=fake.sleep, perf_counter_ns=fake.now_ns))
     monkeypatch.setattr(sim_backend, "time", types.SimpleNamespace(monotonic=fake.monotonic))
-    assert main(["move", "home", "--realtime", "--settle", "0.1"]) == 0
+    args = argparse.Namespace(backend="sim", yes=True)
+    with MujocoBackend(realtime=True) as backend:
+        runner = MoveRunner(backend, {"speed": 1.0, "settle": 0.1})
+        from wamctl.moves import named_pose
+
+        assert move_cli._move(runner, named_pose("home").tolist(), args, Console(), Console(stderr=True),
+                              session=False) == 0
+        assert backend.is_active and backend.held_command is not None   # held, not let go
     out = capsys.readouterr().out
     assert "wall clock" in out and "final error" in out
     assert fake.sleeps and fake.t_ns > 10**12 + 10**9   # it ran on the fake wall clock (> 1 s)
-    assert "overruns 0" in out
+    assert "overruns 0" in out and "late events 0" in out
+
+
+def test_move_on_the_wall_clock_runs_in_the_real_time_child(capsys):
+    """`wamctl move home --realtime`: the loop in its real-time child, the host probe beside
+    it. Functional, on the host's own wall clock: the move completes, or a stall the arm
+    does not survive stops it and the command says whose it was; only a stall the probe
+    saw as the host's is run again."""
+    for _ in range(3):
+        code = main(["move", "home", "--realtime", "--settle", "0.1"])
+        captured = capsys.readouterr()
+        if code == 0 or "cause: host" not in captured.err:
+            break
+    assert code == 0, captured.err
+    assert "wall clock" in captured.out and "final error" in captured.out
+    assert "host probe: late events" in captured.out
 
 
 @pytest.mark.parametrize("argv, needle", [

@@ -40,7 +40,7 @@ class Attribution:
 
 
 def attribute(when_ns: int, span_ns: int, wakeups: np.ndarray, window: tuple[int, int], *,
-              slack_ns: int = 0) -> Attribution:
+              slack_ns: int = 0, min_late_ns: int = 0) -> Attribution:
     """Attribute a fault seen at ``when_ns`` whose cause lies in ``[when - span, when]``.
 
     A probe wake-up at ``t`` that was ``L`` late means the probe was kept from
@@ -62,10 +62,15 @@ def attribute(when_ns: int, span_ns: int, wakeups: np.ndarray, window: tuple[int
         The probe's coverage ``(start, end)`` [ns].
     slack_ns : int
         Tolerance on each side [ns].
+    min_late_ns : int
+        Only a probe wake-up at least this late counts (a stall that could explain
+        the fault: a 0.3 ms hiccup of the probe does not explain a 25 ms hold).
     """
     lo, hi = when_ns - max(0, span_ns) - slack_ns, when_ns + slack_ns
     w = np.asarray(wakeups, dtype=np.int64)
     w = w.reshape(len(w), -1) if w.size else np.zeros((0, 2), dtype=np.int64)
+    if w.size and min_late_ns > 0:
+        w = w[w[:, 1] >= min_late_ns]
     if w.size:
         held_from = w[:, 0] - w[:, 1]
         overlap = (held_from <= hi) & (w[:, 0] >= lo)
@@ -79,11 +84,33 @@ def attribute(when_ns: int, span_ns: int, wakeups: np.ndarray, window: tuple[int
 
 def match_events(events: np.ndarray, wakeups: np.ndarray, window: tuple[int, int], *,
                  slack_ns: int = 0) -> dict[str, int]:
-    """Attribute each of the loop's late events ``(time, lateness)`` [ns]; count the causes."""
+    """Attribute each of the loop's late events ``(time, lateness)`` [ns]; count the causes
+    (the host's if the probe was held at least half as long at that moment)."""
     counts = {"host": 0, "ours": 0, "unknown": 0}
     for when, late in np.asarray(events, dtype=np.int64).reshape(-1, 2):
-        counts[attribute(int(when), int(late), wakeups, window, slack_ns=slack_ns).cause] += 1
+        counts[attribute(int(when), int(late), wakeups, window, slack_ns=slack_ns,
+                         min_late_ns=int(late) // 2).cause] += 1
     return counts
+
+
+#: Backend faults of timing (replies late or missing): the host's only if the probe was
+#: held at least this fraction of a period (the reply deadline is half a period by default).
+TIMING_FAULTS = frozenset({"puck_silent", "late_reply"})
+TIMING_FRACTION = 0.25
+#: ... judged over this many periods before them (``--max-missed`` up to 7, and the deadline).
+TIMING_SPAN = 8
+
+
+def significant_late_ns(fault: dict[str, Any], period: float) -> int:
+    """How late a probe wake-up must be to explain ``fault`` [ns]: half of a stall's
+    excess hold (quantity ``"overrun"``, ``value`` the hold [s]), a quarter period for
+    late or missing replies, the probe's trigger otherwise (any late wake-up)."""
+    value = fault.get("value")
+    if fault.get("quantity") == "overrun" and isinstance(value, float) and math.isfinite(value):
+        return max(0, round(0.5 * (value - period) * 1e9))
+    if fault.get("quantity") in TIMING_FAULTS:
+        return round(TIMING_FRACTION * period * 1e9)
+    return 0
 
 
 # -- what the real-time session adds to a result -----------------------------------------------
@@ -105,8 +132,11 @@ def attribute_faults(faults: list[dict[str, Any]], report: ProbeReport) -> None:
     """Add ``cause`` and ``probe_late_us`` to each fault record (a dict with ``quantity``,
     ``message`` and ``wall_ns``) against ``report``'s late wake-ups and window.
 
-    A stall (quantity ``"overrun"``) is judged over its hold (``value`` [s]);
-    any other fault over the two periods before it.
+    A stall (quantity ``"overrun"``) is judged over its hold (``value`` [s]),
+    late or missing replies over the :data:`TIMING_SPAN` periods before them (the
+    ``--max-missed`` ticks in a row that make the fault), any other fault over the
+    two periods before it; only probe wake-ups late enough to explain it count
+    (:func:`significant_late_ns`).
     """
     window = (report.start_ns, report.end_ns)
     slack = round(report.period * 1e9)
@@ -115,10 +145,14 @@ def attribute_faults(faults: list[dict[str, Any]], report: ProbeReport) -> None:
         if when is None:
             continue
         value = fault.get("value")
-        span = value if fault.get("quantity") == "overrun" and isinstance(value, float) \
-            and math.isfinite(value) else 2 * report.period
-        fault.update(attribute(int(when), round(span * 1e9), report.wakeups, window,
-                               slack_ns=slack).as_dict())
+        if fault.get("quantity") == "overrun" and isinstance(value, float) and math.isfinite(value):
+            span = value
+        elif fault.get("quantity") in TIMING_FAULTS:
+            span = TIMING_SPAN * report.period
+        else:
+            span = 2 * report.period
+        fault.update(attribute(int(when), round(span * 1e9), report.wakeups, window, slack_ns=slack,
+                               min_late_ns=significant_late_ns(fault, report.period)).as_dict())
 
 
 def annotate(result: Any, report: ProbeReport, faults_against: ProbeReport | None = None) -> None:

@@ -6,6 +6,12 @@ inverse-dynamics feed-forward + PD and the safety monitor in between. ``home``
 is libbarrett's HOME clipped inside the soft joint limits (J4 3.13 -> 3.04 rad:
 HOME sits on the J4 stop); ``start`` is the ball-in-a-cup start pose.
 
+On the wall clock (``--backend can``, or the simulation with ``--realtime``)
+the backend and the loop run in a real-time child process
+(:mod:`wamctl.rtsession`: SCHED_FIFO, locked memory, no other thread; the CAN
+start-up once; the host probe beside it, and a fault's cause, host or ours,
+is printed); in lockstep everything runs in this process.
+
 On the real arm (``--backend can``) the command asks for confirmation before
 anything moves unless ``--yes`` is given. When the command ends the backend is
 closed, which idles the pucks: the WAM has no brakes (idle pucks only brake the
@@ -15,16 +21,15 @@ it to a resting pose such as ``home``) before the command returns.
 From outside the soft joint limits (after a fault the idled arm sinks until it
 rests on a stop, 0.05 rad beyond them; home is folded against the J2 and J4
 stops) the move says which joints are out by how much, waits until the arm is
-at rest, brings those joints just inside at :data:`RECOVERY_SPEED` of the move
-limits (or ``--speed``, if slower) while the others hold, then makes the move
-asked for. On the way the limits tighten as each joint comes in (``wamctl.safety``).
+at rest, brings those joints just inside at 20 % of the move limits (or
+``--speed``, if slower) while the others hold, then makes the move asked for
+(the arm held in between). On the way the limits tighten as each joint comes in
+(``wamctl.safety``).
 """
 from __future__ import annotations
 
 import argparse
-import math
 import sys
-import time
 from typing import Any
 
 import numpy as np
@@ -34,20 +39,11 @@ from rich.table import Table
 
 from .. import robot
 from ..backend import create_backend
-from ..errors import ConfigError
+from ..errors import ConfigError, SafetyFault
 from .common import add_backend_arguments, backend_options, number_in
 
 #: ``--speed``: a number in (0, 1].
 speed_factor = number_in(float, 0.0, 1.0, low_open=True)
-#: Scale of the move limits when the move starts outside the soft joint limits.
-RECOVERY_SPEED = 0.2
-#: The arm is at rest for a recovery move below this joint speed [rad/s] ...
-REST_SPEED = 0.05
-#: ... or after this long [s] (a lockstep simulation does not move while waited for).
-REST_WAIT = 3.0
-#: How far inside its soft limits a recovery brings a joint [rad], and how long it then holds [s].
-RECOVERY_INSET = 0.02
-RECOVERY_SETTLE = 0.2
 #: ``--settle``: a finite number of seconds >= 0.
 seconds_at_least_zero = number_in(float, 0.0, unit="s")
 
@@ -84,115 +80,99 @@ def _goal(args: argparse.Namespace) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..loop import ControlLoop
-    from ..moves import MoveLimits, prepare_move, run_move
-    from ..rt import request_realtime, restore
+    from ..rtsession import in_lockstep
 
     out = Console()
     err = Console(stderr=True)
-    goal = _goal(args)
-    limits = MoveLimits().scaled(args.speed) if args.speed != 1.0 else MoveLimits()
-    with create_backend(args.backend, **backend_options(args)) as backend:
-        loop = ControlLoop(backend)
-        outside = _outside_soft_limits(loop, backend.open().read().q)
-        if outside:
-            err.print(f"[bold]{escape(outside)}[/bold]", soft_wrap=True)
+    goal = _goal(args).tolist()
+    options = backend_options(args)
+    config = {"speed": args.speed, "settle": args.settle}
+    if in_lockstep(args.backend, options):
+        from ..movesession import MoveRunner
 
-        def plan() -> Any:
-            prepared = _recovery(loop, args.speed) if outside else \
-                prepare_move(loop, goal, limits=limits, settle=args.settle)
-            _show(out, prepared.move, backend.name, loop.clock.realtime,
-                  "back inside the soft limits" if outside else "move plan")
-            return prepared
+        with create_backend(args.backend, **options) as backend:
+            return _move(MoveRunner(backend, config), goal, args, out, err, session=False)
+    from ..rtsession import RealtimeRunner, SessionSpec
 
-        prepared = plan()
-        if args.backend == "can" and not args.yes:
-            if not sys.stdin.isatty():
-                raise ConfigError("refusing to move a real arm without confirmation; pass --yes",
-                                  source="wamctl move", field="--yes")
-            err.print("[bold]The arm will move. Keep the E-stop at hand. Press Enter to start, "
-                      "Ctrl-C to abort.[/bold]")
-            input()
-            # the arm may have been moved while we waited: plan again from where it is now
-            prepared = plan()
-        # the CLI process has no other threads, so the loop runs alone in it
-        grant = request_realtime() if loop.clock.realtime else None
-        try:
-            if outside:
-                run_move(loop, prepared).loop.raise_for_fault()
-                err.print("inside the soft limits: now the move to the goal")
-                prepared = prepare_move(loop, goal, limits=limits, settle=args.settle)
-                _show(out, prepared.move, backend.name, loop.clock.realtime, "move plan")
-            result = run_move(loop, prepared)
-        finally:
-            if grant is not None:
-                restore()
-        stats = result.loop.stats
-        table = Table(title="result: final error q_goal - q")
-        for col in ("joint", "q [rad]", "error [rad]"):
-            table.add_column(escape(col), justify="right")
-        q = result.loop.final_state.q
-        for j in range(robot.N_JOINTS):
-            table.add_row(f"J{j + 1}", f"{q[j]:+.4f}", f"{result.final_error[j]:+.2e}")
-        out.print(table)
-        out.print(f"{stats.ticks} ticks, compute p50/p99 {stats.compute_us['p50']:.1f}/"
-                  f"{stats.compute_us['p99']:.1f} µs, lateness p99 {stats.lateness_us['p99']:.1f} µs, "
-                  f"overruns {stats.overruns}; max |error| {result.max_error:.2e} rad",
-                  soft_wrap=True)
-        if grant is not None and grant.errors:
-            err.print("real time: " + "; ".join(grant.errors))
-        result.loop.raise_for_fault()
+    spec = SessionSpec(args.backend, options, "wamctl.movesession:make_move_runner", config)
+    with RealtimeRunner(spec, notify=lambda text: err.print(f"wamctl: {escape(text)}")) as runner:
+        grant = runner.ready.get("realtime", {})
+        if grant.get("errors"):
+            err.print("real time: " + escape("; ".join(grant["errors"])), soft_wrap=True)
+        return _move(runner, goal, args, out, err, session=True)
+
+
+def _move(runner: Any, goal: list[float], args: argparse.Namespace, out: Console, err: Console, *,
+          session: bool) -> int:
+    """The command's steps on a :class:`~wamctl.movesession.MoveRunner`, in this process or
+    in the real-time child (``session``: calls that move go through the host probe's window)."""
+    def execute() -> Any:
+        outcome = runner.call("execute") if session else runner.execute()
+        _report_fault(err, outcome)
+        return outcome
+
+    outside = runner.outside()
+    if outside:
+        err.print(f"[bold]{escape(outside)}[/bold]", soft_wrap=True)
+    plan = runner.prepare(None if outside else goal)
+    _show(out, plan)
+    if args.backend == "can" and not args.yes:
+        if not sys.stdin.isatty():
+            raise ConfigError("refusing to move a real arm without confirmation; pass --yes",
+                              source="wamctl move", field="--yes")
+        err.print("[bold]The arm will move. Keep the E-stop at hand. Press Enter to start, "
+                  "Ctrl-C to abort.[/bold]")
+        input()
+        # the arm may have been moved while we waited: plan again from where it is now
+        plan = runner.prepare(None if outside else goal)
+        _show(out, plan)
+    if outside:
+        recovered = execute()
+        if recovered.fault is not None:
+            raise SafetyFault(recovered.fault, recovered.record)
+        err.print("inside the soft limits: now the move to the goal")
+        plan = runner.prepare(goal)
+        _show(out, plan)
+    outcome = execute()
+    stats = outcome.stats
+    table = Table(title="result: final error q_goal - q")
+    for col in ("joint", "q [rad]", "error [rad]"):
+        table.add_column(escape(col), justify="right")
+    for j in range(robot.N_JOINTS):
+        table.add_row(f"J{j + 1}", f"{outcome.final_q[j]:+.4f}", f"{outcome.final_error[j]:+.2e}")
+    out.print(table)
+    probe = outcome.info.get("host_probe")
+    beside = "" if not probe or probe.get("tool") == "none" else \
+        f" (host probe: late events {probe['late_events']}, p99 {probe['p99_us']} µs, max {probe['max_us']} µs)"
+    out.print(f"{stats['ticks']} ticks, compute p50/p99 {stats['compute_us']['p50']:.1f}/"
+              f"{stats['compute_us']['p99']:.1f} µs, lateness p99 {stats['lateness_us']['p99']:.1f} µs, "
+              f"overruns {stats['overruns']}, late events {stats['late_events']}{beside}; "
+              f"max |error| {outcome.max_error:.2e} rad", soft_wrap=True)
+    if outcome.fault is not None:
+        raise SafetyFault(outcome.fault, outcome.record)
     return 0
 
 
-def _show(out: Console, move: Any, backend: str, realtime: bool, title: str) -> None:
+def _report_fault(err: Console, outcome: Any) -> None:
+    """Say whose a fault was, when the host probe could tell (the error itself follows)."""
+    fault = outcome.info.get("fault") or {}
+    cause = fault.get("cause")
+    if outcome.fault is None or cause is None:
+        return
+    why = {"host": f"the host probe was held up at that moment too ({fault.get('probe_late_us')} µs late): "
+                   f"a stall of the host, not of wamctl",
+           "ours": "the host probe ran on time throughout: not the host's stall",
+           "unknown": "no probe covered that moment"}[cause]
+    err.print(f"cause: {cause} ({why})", markup=False, soft_wrap=True)
+
+
+def _show(out: Console, plan: Any) -> None:
     """The plan as a table: per joint from, to, peak speed and its limit."""
-    plan = Table(title=f"{title}: {move.duration:.3f} s on the {backend} backend "
-                       f"({'wall clock' if realtime else 'lockstep'})")
+    table = Table(title=f"{plan.title}: {plan.duration:.3f} s on the {plan.backend} backend "
+                        f"({'wall clock' if plan.realtime else 'lockstep'})")
     for col in ("joint", "from [rad]", "to [rad]", "peak |dq| [rad/s]", "limit [rad/s]"):
-        plan.add_column(escape(col), justify="right")
-    peak = move.peak_velocity()
+        table.add_column(escape(col), justify="right")
     for j in range(robot.N_JOINTS):
-        plan.add_row(f"J{j + 1}", f"{move.q_start[j]:+.4f}", f"{move.q_goal[j]:+.4f}",
-                     f"{peak[j]:.3f}", f"{move.limits.velocity[j]:.3f}")
-    out.print(plan)
-
-
-def _outside_soft_limits(loop: Any, q: np.ndarray) -> str:
-    """A sentence naming the joints outside the soft limits and by how much ("" if none)."""
-    lower, upper = loop.limits.soft_lower, loop.limits.soft_upper
-    out = [j for j in range(robot.N_JOINTS) if not lower[j] <= q[j] <= upper[j]]
-    if not out:
-        return ""
-    joints = "; ".join(f"J{j + 1} at {q[j]:+.3f} rad, {max(lower[j] - q[j], q[j] - upper[j]):.3f} rad "
-                       f"outside [{lower[j]:+.3f}, {upper[j]:+.3f}]" for j in out)
-    return (f"{joints} (the soft limits keep {loop.limits.margin:g} rad from the stops; an arm "
-            f"idled after a fault sinks until it rests on one, and home is folded against them). "
-            f"First back inside, from rest, at {RECOVERY_SPEED:.0%} of the move limits; then the "
-            f"move to the goal.")
-
-
-def _recovery(loop: Any, speed: float) -> Any:
-    """A slow move from rest that brings every joint outside the soft limits
-    :data:`RECOVERY_INSET` inside them; the others hold where they are.
-
-    It waits (up to :data:`REST_WAIT`) until the arm is at rest: a slow sink
-    outward would make a plan from the moving state overshoot further out before
-    it turns, which the planner rightly refuses.
-    """
-    from ..controllers import JointTracking
-    from ..moves import MoveLimits, PreparedMove, plan_move
-
-    backend = loop.backend
-    deadline = time.monotonic() + REST_WAIT
-    state = backend.read()
-    while np.abs(state.dq).max() > REST_SPEED and time.monotonic() < deadline:
-        time.sleep(loop.period)
-        state = backend.read()
-    lower, upper = loop.limits.soft_lower, loop.limits.soft_upper
-    inside = np.clip(state.q, lower + RECOVERY_INSET, upper - RECOVERY_INSET)
-    goal = np.where((state.q < lower) | (state.q > upper), inside, state.q)
-    move = plan_move(state.q, goal, MoveLimits().scaled(min(speed, RECOVERY_SPEED)), safety=loop.limits)
-    reference = move.as_reference(loop.period)
-    return PreparedMove(move, JointTracking(loop.dynamics, reference),
-                        len(reference) + int(math.ceil(RECOVERY_SETTLE / loop.period)))
+        table.add_row(f"J{j + 1}", f"{plan.q_start[j]:+.4f}", f"{plan.q_goal[j]:+.4f}",
+                      f"{plan.peak_velocity[j]:.3f}", f"{plan.velocity_limit[j]:.3f}")
+    out.print(table)
