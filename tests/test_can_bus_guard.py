@@ -306,4 +306,5 @@ def test_bench_can_runs_through_the_control_loop_and_its_safety_monitor(monkeypa
     monkeypatch.setattr(robot, "TORQUE_LIMIT", robot.TORQUE_LIMIT * 1e-6)
     assert main(["bench", "can", "--seconds", "0.05", "--period", "0.01", "--no-rt"]) == 1
     result = json.loads(capsys.readouterr().out)
-    assert result["faults"] and {f["kind"] for f in result["faults"]} == {"torque"}
+    assert result["faults"] and {f["quantity"] for f in result["faults"]} == {"torque"}
+    assert result["host_probe"] is not None and {"late_events", "p99_us", "max_us"} <= set(result["host_probe"])

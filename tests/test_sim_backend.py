@@ -270,21 +270,39 @@ def test_chosen_physics_dt_divides_the_period(period, timestep):
 
 
 # -- real time --------------------------------------------------------------------------
-def test_realtime_simulation_time_follows_the_wall_clock():
+def test_realtime_simulation_time_follows_the_wall_clock(monkeypatch):
+    """On injected time (the backend's monotonic clock is a FakeTime): read() simulates the
+    whole periods the wall clock has let pass, never more (it is never ahead), the last
+    torque held; write() only holds the torque; beyond MAX_CATCH_UP the excess wall time
+    is dropped and counted."""
+    import types
+
+    from wamctl.clock import FakeTime
+    from wamctl.drivers.sim import backend as sim_backend
+
+    fake = FakeTime(start_ns=5 * 10**9)
+    monkeypatch.setattr(sim_backend, "time", types.SimpleNamespace(monotonic=fake.monotonic))
     with MujocoBackend(realtime=True) as sim:
         assert not sim.lockstep
         sim.activate()
-        t0_sim, t0_wall = sim.read().t, time.monotonic()
+        t0 = sim.read().t
         assert sim.write(np.zeros(N_JOINTS)) is Status.OK
-        assert sim.time == t0_sim                     # write only holds the torque
-        while time.monotonic() - t0_wall < 0.3:
-            sim.read()
-            time.sleep(0.005)
-        elapsed_sim = sim.read().t - t0_sim
-        elapsed_wall = time.monotonic() - t0_wall
-        # never ahead of the wall clock; behind it only by scheduling noise
-        assert 0.5 < elapsed_sim / elapsed_wall <= 1.0 + sim.period / elapsed_wall
-        assert sim.read().t == pytest.approx(round(sim.read().t / sim.period) * sim.period)
+        assert sim.time == t0                          # write only holds the torque
+        period_ns = round(sim.period * 1e9)
+        rng = np.random.default_rng(3)
+        elapsed_ns = 0
+        for _ in range(40):
+            step = int(rng.integers(0, 5 * period_ns))   # reads at any phase of the period
+            fake.advance(step)
+            elapsed_ns += step
+            t = sim.read().t - t0
+            assert t == pytest.approx(round(elapsed_ns / period_ns) * sim.period, abs=1e-12)
+            assert t <= elapsed_ns / 1e9 + sim.period / 2      # never ahead of the wall clock
+        overruns = sim.describe()["overruns"]
+        fake.advance(round(1.0 * 1e9))                 # the simulation "stopped" for 1 s
+        before = sim.read().t
+        assert sim.read().t - before <= sim_backend.MAX_CATCH_UP + sim.period
+        assert sim.describe()["overruns"] == overruns + 1
 
 
 def test_realtime_holds_the_last_torque_between_writes():

@@ -13,11 +13,13 @@ disabled collector and a short switch interval. Each request may be refused
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
 import os
 import sys
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,3 +139,24 @@ def restore() -> None:
             gc.enable()
     if "switch_interval" in _saved:
         sys.setswitchinterval(_saved.pop("switch_interval"))
+
+
+@contextlib.contextmanager
+def fifo_thread(priority: int) -> Iterator[bool]:
+    """SCHED_FIFO at ``priority`` for the calling thread inside the block (threads it starts
+    there inherit it), the old policy restored after; yields whether it was granted.
+
+    For test rigs and benchmarks that run both ends of a real-time exchange as threads of
+    one process: a busy host (``stress-ng --cpu``) then cannot starve them.
+    """
+    try:
+        old = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (AttributeError, OSError):
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, old[0], os.sched_param(old[1]))

@@ -18,12 +18,25 @@ goes on until ``--seconds`` are spent. The run uses SCHED_FIFO and locked
 memory when permitted (``--no-rt`` to skip), a 100 us GIL switch interval
 (both ends share one interpreter) and a frozen collector.
 
+With ``--emulator process`` the ends are processes, as the host and the
+pucks are on the real arm: the virtual WAM runs in a real-time process of its
+own (clock pacing: the emulated arm moves on the wall clock, every frame
+simulated at its bus timestamp; ``wamctl.drivers.can.emulator.process``), on a
+bus that crosses processes (``vcan0`` where the kernel has it, else ``wamctl
+hub``), and the CAN backend with the loop runs in the real-time child of the
+session every wall-clock command uses (:mod:`wamctl.rtsession`); ``-i``/``-c``
+do not apply. Either way the independent host probe (:mod:`wamctl.probe`,
+cyclictest where installed) covers the same window, one priority above the
+loop, and the report carries its figures (``host_probe``) and each fault's
+cause (host or ours).
+
 Measured per tick: *cycle* = the backend's ``read()`` starts -> its ``write()``
 returns (position request, 7 replies, the controller and the safety check,
 both torque frames sent). Printed as one JSON object on stdout: ``cycle_us``
-percentiles, frames per cycle, the faults, and the bus time/load the frames
-would take on a 1 Mbit/s bus: bits per frame from each DLC with worst-case
-stuffing (``47 + 8n + floor((34 + 8n - 1)/4)``) and without (``47 + 8n``).
+percentiles, frames per cycle, the faults, ``host_probe {late_events, p99_us,
+max_us}``, and the bus time/load the frames would take on a 1 Mbit/s bus:
+bits per frame from each DLC with worst-case stuffing (``47 + 8n + floor((34 +
+8n - 1)/4)``) and without (``47 + 8n``).
 """
 from __future__ import annotations
 
@@ -32,6 +45,7 @@ import ctypes
 import gc
 import importlib
 import json
+import math
 import os
 import sys
 import time
@@ -40,7 +54,9 @@ from typing import Any
 
 import numpy as np
 
+from ..attribution import attribute_faults
 from ..cli.common import number_in, period_seconds, positive_float, positive_int
+from ..probe import HostProbe, probe_priority
 
 #: The WAM's bus speed [bit/s].
 BUS_BITRATE = 1_000_000
@@ -74,6 +90,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="allow the emulated WAM on a bus with CAN hardware (only if no arm is on it)")
     parser.add_argument("--no-rt", dest="rt", action="store_false",
                         help="do not try SCHED_FIFO + mlockall (default: try, as the control loop does)")
+    parser.add_argument("--emulator", choices=("thread", "process"), default="thread",
+                        help="thread (default): both ends in this process; process: the virtual WAM in "
+                             "its own real-time process and the loop in the session's, over vcan0 or "
+                             "wamctl hub")
+    parser.add_argument("--probe", choices=("auto", "cyclictest", "python", "none"), default="auto",
+                        help="the host probe beside the measurement (default auto: cyclictest where installed)")
     parser.set_defaults(func=run)
 
 
@@ -137,7 +159,160 @@ class CycleTimer:
             self.backend.__dict__.pop(name, None)
 
 
+def _fault(fault: Any, cycle: int) -> dict[str, Any]:
+    """A fault as a JSON record: its fields (NaN as null), and the cycle it came at."""
+    record = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in fault.as_dict().items()}
+    return {**record, "cycle": cycle}
+
+
+def _cycle_summary(ns: np.ndarray) -> dict[str, float] | None:
+    if not ns.size:
+        return None
+    us = ns / 1e3
+    return {"p50": round(float(np.percentile(us, 50)), 1), "p99": round(float(np.percentile(us, 99)), 1),
+            "max": round(float(us.max()), 1)}
+
+
+def _bus_figures(period: float, safety_poll_ticks: int, cycles: int, sent: int, received: int) -> dict[str, Any]:
+    """Frames per cycle as counted, and the time and load they take on a 1 Mbit/s bus."""
+    n = max(1, cycles)
+    polls = 1.0 / safety_poll_ticks
+    # per cycle: GET P (1 B), 7 replies (3 B), 2 packed torques (8 B), GET MODE (1 B) + reply (4 B) / k
+    dlcs = {1: 1 + polls, 3: 7.0, 8: 2.0, 4: polls}
+    worst, nominal = frame_bits(dlcs)
+    rate = 1.0 / period
+    return {
+        "frames_per_cycle": {"sent": round(sent / n, 3), "received": round(received / n, 3),
+                             "total": round((sent + received) / n, 3)},
+        "bus_bits_per_cycle": {"worst_case": round(worst, 1), "nominal": round(nominal, 1)},
+        "bus_time_per_cycle_us_at_1Mbit": {"worst_case": round(worst / BUS_BITRATE * 1e6, 1),
+                                           "nominal": round(nominal / BUS_BITRATE * 1e6, 1)},
+        "bus_load_at_1Mbit": {"worst_case": round(worst * rate / BUS_BITRATE, 4),
+                              "nominal": round(nominal * rate / BUS_BITRATE, 4)},
+        "max_rate_hz_at_1Mbit_worst_case": round(BUS_BITRATE / worst, 1),
+    }
+
+
+class CycleResult:
+    """What :meth:`CycleRunner.measure` returns; the session fills ``info`` with the probe's figures."""
+
+    def __init__(self, info: dict[str, Any]) -> None:
+        self.info = info
+
+
+class CycleRunner:
+    """The measurement's host side as a session runner (the loop process of ``--emulator
+    process``): :class:`PoseHold` through the control loop, every cycle timed, faults
+    counted and ridden through until ``seconds`` are spent (the emulated operator
+    re-activates at once)."""
+
+    def __init__(self, backend: Any, config: dict[str, Any]) -> None:
+        self.backend = backend
+        self.seconds = float(config["seconds"])
+        self.safety_poll_ticks = int(config.get("safety_poll_ticks", 1))
+
+    def measure(self) -> CycleResult:
+        from ..controllers import PoseHold
+        from ..dynamics import ArmDynamics
+        from ..loop import ControlLoop
+
+        backend, period = self.backend, self.backend.period
+        dynamics = ArmDynamics()
+        loop = ControlLoop(backend, dynamics)
+        backend.activate()
+        hold = PoseHold(dynamics, backend.read().q.copy())
+        n_cycles = max(1, int(self.seconds / period))
+        stats0 = dict(backend.stats.as_dict())
+        timer = CycleTimer(backend, n_cycles + 1000)
+        faults: list[dict[str, Any]] = []
+        late = 0
+        started = time.monotonic()
+        try:
+            while timer.n < n_cycles and time.monotonic() - started < 3 * self.seconds + 10:
+                result = loop.run(hold, n_cycles - timer.n)
+                late += result.stats.late_events
+                if result.fault is not None:
+                    faults.append(_fault(result.fault, timer.n))
+        finally:
+            timer.remove()
+        stats = backend.stats.as_dict()
+        cycles = stats["cycles"] - stats0["cycles"]
+        info = {"cycles": int(timer.n), "cycle_us": _cycle_summary(timer.ns[:timer.n]),
+                **_bus_figures(period, self.safety_poll_ticks, cycles, stats["frames_sent"] - stats0["frames_sent"],
+                               stats["frames_received"] - stats0["frames_received"]),
+                "missed_replies": stats["missed_replies"] - stats0["missed_replies"],
+                "late_replies": stats["late_replies"] - stats0["late_replies"],
+                "late_events": late, "faults": faults,
+                "backend": {"max_missed": backend.max_missed, "reply_timeout_s": backend.reply_timeout}}
+        return CycleResult(info)
+
+
+def make_cycle_runner(backend: Any, config: dict[str, Any]) -> CycleRunner:
+    """:class:`~wamctl.rtsession.SessionSpec` runner factory: ``{"seconds", "safety_poll_ticks"}``."""
+    return CycleRunner(backend, config)
+
+
+def _process_mode(args: argparse.Namespace) -> int:
+    """``--emulator process``: the pucks, the bus and the loop each in a process of their own."""
+    from rich.console import Console
+
+    from ..rtsession import RealtimeRunner, SessionSpec
+
+    process = importlib.import_module("wamctl.drivers.can.emulator.process")
+    console = Console(stderr=True)
+    options: dict[str, Any] = {k: v for k, v in (("max_missed", args.max_missed),
+                                                 ("reply_timeout", args.reply_timeout)) if v is not None}
+    with process.shared_bus() as bus, \
+            process.EmulatorProcess(bus, period=args.period, activate=True, auto_activate=0.0) as wam:
+        backend = {**bus, "period": args.period, "zeroing": "home", "safety_poll_ticks": args.safety_poll_ticks,
+                   "wake_time": 0.05, "query_timeout": 0.2, **options}
+        spec = SessionSpec("can", backend, f"{__name__}:make_cycle_runner",
+                           {"seconds": args.seconds, "safety_poll_ticks": args.safety_poll_ticks},
+                           probe=None if args.probe == "none" else args.probe)
+        console.print(f"[bold]bench can[/]: {args.seconds:g} s at {1 / args.period:.0f} Hz, the virtual WAM "
+                      f"in its own process (FIFO {wam.ready['realtime']['priority']}: "
+                      f"{'granted' if wam.ready['realtime']['sched_fifo'] else 'refused'}) over "
+                      f"{bus['interface']}/{bus['channel']}, the loop in the session's child")
+        with RealtimeRunner(spec, notify=lambda text: console.print(f"wamctl: {text}", markup=False)) as runner:
+            with console.status("measuring"):
+                measured = runner.call("measure")
+            grant = runner.ready.get("realtime", {})
+        emulator = wam.snapshot()["stats"]
+    info = measured.info
+    report: dict[str, Any] = {"bench": "can", "emulator": "process", "interface": bus["interface"],
+                              "period_s": args.period, **{k: v for k, v in info.items() if k != "host_probe"}}
+    probe = info.get("host_probe")
+    report["host_probe"] = None if probe is None else {k: probe[k] for k in ("late_events", "p99_us", "max_us")}
+    report["probe"] = probe
+    report["emulator_late_events"] = emulator.get("late_events")
+    report["loop"] = "ControlLoop + SafetyMonitor (PoseHold), in the real-time session's child"
+    report["scheduling"] = "fifo" if grant.get("sched_fifo") else "other"
+    report["realtime_errors"] = list(grant.get("errors", []))
+    cycle = report.get("cycle_us")
+    if cycle and probe is not None and probe.get("p99_us") is not None:
+        report["targets"] = {"cycle_p99_le_1ms_when_probe_p99_le_100us":
+                             None if probe["p99_us"] > 100 else cycle["p99"] <= 1000.0}
+    _say(console, report)
+    json.dump(report, sys.stdout)
+    sys.stdout.write("\n")
+    return 0 if not report["faults"] and report["cycles"] else 1
+
+
+def _say(console: Any, report: dict[str, Any]) -> None:
+    for fault in report["faults"]:
+        cause = f" (cause: {fault['cause']})" if "cause" in fault else ""
+        console.print(f"fault at cycle {fault.get('cycle')}: {fault['message']}{cause}", markup=False)
+    cycle = report.get("cycle_us")
+    if cycle:
+        probe = report.get("host_probe") or {}
+        console.print(f"cycle p50 {cycle['p50']} us, p99 {cycle['p99']} us; {len(report['faults'])} fault(s); "
+                      f"host probe p99 {probe.get('p99_us')} us, late events {probe.get('late_events')}; bus load "
+                      f"{100 * report['bus_load_at_1Mbit']['worst_case']:.1f} % worst case", markup=False)
+
+
 def run(args: argparse.Namespace) -> int:
+    if args.emulator == "process":
+        return _process_mode(args)
     host = importlib.import_module("wamctl.drivers.can.host")
     emulator = importlib.import_module("wamctl.drivers.can.emulator")
     arms = importlib.import_module("wamctl.drivers.sim.arm")
@@ -183,12 +358,16 @@ def run(args: argparse.Namespace) -> int:
         gc.freeze()
         timer = CycleTimer(backend, n_cycles + 1000)
         started = time.monotonic()
-        with console.status("measuring"):
-            while timer.n < n_cycles and time.monotonic() - started < 3 * args.seconds + 10:
-                result = loop.run(hold, n_cycles - timer.n)
-                if result.fault is not None:
-                    faults.append({"kind": result.fault.quantity, "tick": timer.n,
-                                   "message": str(result.fault)})
+        probe = None if args.probe == "none" else \
+            HostProbe(args.period, probe_priority(RT_PRIORITY), args.probe).start()
+        try:
+            with console.status("measuring"):
+                while timer.n < n_cycles and time.monotonic() - started < 3 * args.seconds + 10:
+                    result = loop.run(hold, n_cycles - timer.n)
+                    if result.fault is not None:
+                        faults.append(_fault(result.fault, timer.n))
+        finally:
+            seen = probe.stop() if probe is not None else None
         gc.unfreeze()
         stats = backend.stats
         cycles_run = stats.cycles - stats0["cycles"]
@@ -202,46 +381,30 @@ def run(args: argparse.Namespace) -> int:
         physics.close()
         wam_bus.shutdown()
         host_bus.shutdown()
-    for fault in faults:
-        console.print(f"[red]fault[/] at tick {fault['tick']}: {fault['message']}", markup=True)
-    cycle_us = timer.ns[:timer.n] / 1e3
-    n = max(1, cycles_run)
-    polls = 1.0 / args.safety_poll_ticks
-    # per cycle: GET P (1 B), 7 replies (3 B), 2 packed torques (8 B), GET MODE (1 B) + reply (4 B) / k
-    dlcs = {1: 1 + polls, 3: 7.0, 8: 2.0, 4: polls}
-    worst, nominal = frame_bits(dlcs)
-    rate = 1.0 / args.period
     sent = stats.frames_sent - stats0["frames_sent"]
     received = stats.frames_received - stats0["frames_received"]
+    if seen is not None:
+        attribute_faults(faults, seen)
     result_json: dict[str, Any] = {
         "bench": "can",
+        "emulator": "thread",
         "interface": args.interface,
         "period_s": args.period,
         "cycles": int(timer.n),
-        "cycle_us": {"p50": round(float(np.percentile(cycle_us, 50)), 1),
-                     "p99": round(float(np.percentile(cycle_us, 99)), 1),
-                     "max": round(float(cycle_us.max()), 1)} if timer.n else None,
-        "frames_per_cycle": {"sent": round(sent / n, 3), "received": round(received / n, 3),
-                             "total": round((sent + received) / n, 3)},
-        "bus_bits_per_cycle": {"worst_case": round(worst, 1), "nominal": round(nominal, 1)},
-        "bus_time_per_cycle_us_at_1Mbit": {"worst_case": round(worst / BUS_BITRATE * 1e6, 1),
-                                           "nominal": round(nominal / BUS_BITRATE * 1e6, 1)},
-        "bus_load_at_1Mbit": {"worst_case": round(worst * rate / BUS_BITRATE, 4),
-                              "nominal": round(nominal * rate / BUS_BITRATE, 4)},
-        "max_rate_hz_at_1Mbit_worst_case": round(BUS_BITRATE / worst, 1),
+        "cycle_us": _cycle_summary(timer.ns[:timer.n]),
+        **_bus_figures(args.period, args.safety_poll_ticks, cycles_run, sent, received),
         "missed_replies": stats.missed_replies - stats0["missed_replies"],
         "late_replies": stats.late_replies - stats0["late_replies"],
         "faults": faults,
+        "host_probe": None if seen is None else seen.summary(),
+        "probe": None if seen is None else seen.as_dict(),
         "loop": "ControlLoop + SafetyMonitor (PoseHold at the start pose)",
         "backend": {"max_missed": backend.max_missed, "reply_timeout_s": backend.reply_timeout},
         "gc": "frozen, disabled during each run",
         "gil_switch_interval_s": GIL_SWITCH_INTERVAL,
         "scheduling": sched,
     }
-    if timer.n:
-        console.print(f"cycle p50 {result_json['cycle_us']['p50']} us, p99 {result_json['cycle_us']['p99']} "
-                      f"us; {len(faults)} fault(s); bus load "
-                      f"{100 * result_json['bus_load_at_1Mbit']['worst_case']:.1f} % worst case")
+    _say(console, result_json)
     json.dump(result_json, sys.stdout)
     sys.stdout.write("\n")
     return 0 if not faults and timer.n else 1

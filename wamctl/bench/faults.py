@@ -41,6 +41,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 from rich.console import Console
@@ -65,21 +66,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help=f"kill -9 / resume trials of `wamctl learn ballcup` (default "
                              f"{MIN_KILL9_TRIALS})")
     parser.add_argument("--quick", action="store_true",
-                        help="a smoke run: 10^4 fuzz frames and 3 kill -9 trials (the acceptance "
-                             "criteria on counts are then reported as not met)")
+                        help="a smoke run: 10^4 fuzz frames, 3 kill -9 trials of learn and 2 of the loop "
+                             "process (the acceptance criteria on counts are then reported as not met)")
     parser.add_argument("--seed", type=int, default=0, help="seed of fuzzing and kill moments")
     parser.add_argument("--skip", action="append", choices=SECTIONS, default=[],
                         help="leave a section out (repeatable)")
     parser.set_defaults(func=run)
 
 
-def _faults(err: Console) -> list[dict[str, Any]]:
+def _faults(err: Console, quick: bool = False) -> list[dict[str, Any]]:
+    import functools
+
     from ..campaign import can_faults, loop_faults, loop_kill
     from ..dynamics import ArmDynamics
 
     dynamics = ArmDynamics()
     rows = []
-    for scenario in (*loop_faults.SCENARIOS, *can_faults.SCENARIOS, *loop_kill.SCENARIOS):
+    killed = functools.partial(loop_kill.loop_killed_can, trials=2 if quick else loop_kill.TRIALS)
+    scenarios: list[Callable[[ArmDynamics], Any]] = [*loop_faults.SCENARIOS, *can_faults.SCENARIOS, killed]
+    for scenario in scenarios:
         outcome = scenario(dynamics)
         rows.append(outcome.as_dict())
         err.print(f"  {outcome.name}: " + (f"skipped ({outcome.skipped})" if outcome.skipped else
@@ -118,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     with SocketAudit() as audit:
         if "faults" not in args.skip:
             err.print("[bold]faults[/bold]: injected on the sim and CAN backends")
-            report["faults"] = _faults(err)
+            report["faults"] = _faults(err, args.quick)
         if "fuzz" not in args.skip:
             err.print(f"[bold]fuzz[/bold]: {frames} frames into the CAN receive path")
             report["fuzz"] = _fuzz(args, frames)

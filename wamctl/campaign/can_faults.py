@@ -55,6 +55,7 @@ from ..controllers import Controller, GravityCompensation
 from ..dynamics import ArmDynamics
 from ..errors import WamError
 from ..loop import ControlLoop, EpisodeLog
+from ..rt import fifo_thread
 from ..safety import SafetyLimits
 from ..stall import StallPolicy
 from .inject import BackendTap, Injector
@@ -78,6 +79,8 @@ SWITCH_INTERVAL = 1e-4
 #: interpreter, so holds of a few periods are the rig's own, not the host's; the
 #: rows test the backend's faults. (The default, wamctl.stall, rides T + 20 ms.)
 RIG_STALL = StallPolicy(max_stale=0.2)
+#: SCHED_FIFO priority of the rig's threads (host loop and emulator), where permitted.
+RIG_PRIORITY = 50
 #: Start-up waits for the emulator (generous: a loaded host).
 RIG_OPTIONS = dict(zeroing="home", wake_time=0.02, probe_timeout=0.2, query_timeout=0.2,
                    activate_timeout=2.0)
@@ -174,6 +177,15 @@ def _attempt(name: str, expected: str, controller: Callable[[CanRig], Controller
         return FaultOutcome.skip(name, expected, reason)
     switch = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL)
+    # both ends are threads of this process: as real-time threads (where permitted) a busy
+    # host cannot starve them, which is what a real host and real pucks look like
+    with fifo_thread(RIG_PRIORITY):
+        return _attempt_on_rig(name, expected, controller, dynamics, joint, limits, switch, backend_options)
+
+
+def _attempt_on_rig(name: str, expected: str, controller: Callable[[CanRig], Controller], dynamics: ArmDynamics,
+                    joint: int | None, limits: SafetyLimits | None, switch: float,
+                    backend_options: dict[str, Any]) -> FaultOutcome:
     try:
         rig = CanRig(**backend_options)
         try:

@@ -333,6 +333,7 @@ class VirtualWam:
 
     def _send_all(self, replies: list[Outgoing]) -> None:
         now = time.monotonic()
+        immediate: list[can.Message] = []
         for reply in replies:
             node = (reply.message.arbitration_id & p.FROM_MASK) >> p.FROM_SHIFT
             due = self._reply_due.get(node, 0.0)
@@ -342,7 +343,29 @@ class VirtualWam:
                 self._reply_due[node] = due
                 heapq.heappush(self._scheduled, (due, next(self._sequence), reply.message))
             else:
-                self._send(reply.message)
+                immediate.append(reply.message)
+        if len(immediate) > 1 and self._send_burst(immediate):
+            return
+        for msg in immediate:
+            self._send(msg)
+
+    def _send_burst(self, messages: list[can.Message]) -> bool:
+        """The pucks' replies to one request in one write, where the bus is a socketcand
+        stream (seven pucks answer a GET P within microseconds of each other on a real
+        bus; seven TCP writes, each woken through a hub, take hundreds). False: send one
+        by one."""
+        tcp_send = getattr(self.bus, "_tcp_send", None)   # python-can's SocketCanDaemonBus
+        if not callable(tcp_send):
+            return False
+        from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
+
+        try:
+            tcp_send("".join(convert_can_message_to_ascii_message(m) for m in messages))
+        except (can.CanError, OSError):
+            self.stats.send_failures += len(messages)
+            return True
+        self.stats.frames_sent += len(messages)
+        return True
 
     # -- physics -------------------------------------------------------------------------
     def _positions(self) -> np.ndarray:
