@@ -115,6 +115,12 @@ class FailsafeArm(FakeArm):
     def failsafe(cls, **options):
         return MarkerFailSafe(options["marker"])
 
+    def _close(self) -> None:
+        import os
+
+        with open(self.marker, "a") as f:
+            f.write(f"backend closed pid {os.getpid()}\n")
+
 
 class ProbeRunner:
     """Runner factory target for session tests: each method exercises one path."""
@@ -168,6 +174,42 @@ class ProbeRunner:
 
         loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
         return loop.run(Hang(ArmDynamics()), 10 ** 6)
+
+    def run_briefly(self, ticks: int = 50):
+        """A short clean wall-clock run of gravity compensation: the backend stays active."""
+        from wamctl.clock import WallClock
+        from wamctl.controllers import GravityCompensation
+        from wamctl.loop import ControlLoop
+
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        result = loop.run(GravityCompensation(ArmDynamics()), ticks)
+        return {"fault": None if result.fault is None else result.fault.quantity,
+                "active": self.backend.is_active}
+
+    def commands(self):
+        """What the arm got so far: how many commands, the last one, where it is."""
+        return {"count": len(self.backend.sent), "last": self.backend.sent[-1].tolist() if self.backend.sent else None,
+                "q": self.backend.read().q.tolist(), "active": self.backend.is_active}
+
+    def fail_in(self, ticks: int, kind: str = "puck_silent"):
+        """A backend read fault ``ticks`` commands from now (during the hold between calls)."""
+        self.backend.fail_at = (self.backend.ticks + ticks, "read", kind)
+        return True
+
+    def spin_in_a_tick(self, ticks_before: int):
+        """A wall-clock loop whose controller spins forever (running, never ticking)."""
+        from wamctl.clock import WallClock
+        from wamctl.controllers import GravityCompensation
+        from wamctl.loop import ControlLoop
+
+        class Spin(GravityCompensation):
+            def update(self, tick, state, tau_out):
+                super().update(tick, state, tau_out)
+                while tick == ticks_before:
+                    pass
+
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        return loop.run(Spin(ArmDynamics()), 10 ** 6)
 
     def hold_forever(self):
         """A long wall-clock loop (the test kills the process during it)."""

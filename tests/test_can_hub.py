@@ -356,3 +356,83 @@ def test_frames_are_stamped_when_the_kernel_got_them_not_when_the_hub_did(hub):
     finally:
         sender.shutdown()
         receiver.shutdown()
+
+
+# ----------------------------------------------------------------------------- the fail-safe's handle
+def test_a_client_in_bcm_mode_hears_nothing_but_may_still_send(hub):
+    """socketcand's ``< bcmmode >`` (no subscriptions here): the hub delivers nothing to it,
+    so a handle kept open for hours fills no buffer and holds up nobody; its frames still
+    go out; ``< rawmode >`` puts it back on the bus."""
+    quiet, other = connect(hub), connect(hub)
+    try:
+        quiet._tcp_send("< bcmmode >")
+        time.sleep(JOIN_GRACE + 0.05)
+        dropped = hub.stats.dropped_not_raw
+        for msg in random_frames(1, 20):
+            other.send(msg)
+        deadline = time.monotonic() + 2
+        while hub.stats.dropped_not_raw < dropped + 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert hub.stats.dropped_not_raw == dropped + 20      # none of them was queued for it
+        quiet.send(can.Message(arbitration_id=0x123, data=b"\x01", is_extended_id=False))
+        got = receive(other, 1)
+        assert len(got) == 1 and got[0].arbitration_id == 0x123
+        quiet._tcp_send("< rawmode >")
+        quiet.send(can.Message(arbitration_id=0x124, data=b"", is_extended_id=False))   # joins at once
+        receive(other, 1)
+        sent = random_frames(2, 5)
+        for msg in sent:
+            other.send(msg)
+        heard = receive(quiet, 5)
+        assert [m.arbitration_id for m in heard] == [m.arbitration_id for m in sent]
+    finally:
+        quiet.shutdown()
+        other.shutdown()
+
+
+def test_the_can_fail_safe_idles_an_active_wam_over_the_hub_from_its_quiet_handle(hub, monkeypatch):
+    """CanFailSafe (the CAN backend's Backend.failsafe) opened on the hub, muted while the
+    pucks talk, then engaged: every puck IDLE, the safety puck (read as ACTIVE) demoted."""
+    from wamctl.drivers.can import CanBackend, HeldArm, VirtualWam
+    from wamctl.robot import START
+
+    monkeypatch.setenv("CAN_CONFIG", json.dumps({"host": LOOPBACK, "port": hub.port, "tcp_tune": True}))
+    # pucks, hub and fail-safe share this interpreter here: the safety puck's answer must
+    # not wait 5 ms for the GIL (the fail-safe waits 5 ms for it)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-4)
+    wam_bus = connect(hub)
+    wam = VirtualWam(wam_bus, HeldArm(START), zeroed=True, awake=True).start()
+    wam.press("activate")
+    failsafe = CanBackend.failsafe(interface="socketcand", channel="can0", period=0.002)
+    talker = connect(hub)
+    time.sleep(JOIN_GRACE + 0.05)       # the emulator, silent so far, hears the bus from now on
+    try:
+        before = hub.stats.dropped_not_raw
+        for _ in range(50):
+            talker.send(can.Message(arbitration_id=0x1ABCDE, data=b"\x01", is_extended_id=True))   # nobody answers
+        deadline = time.monotonic() + 2
+        while hub.stats.dropped_not_raw < before + 50 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert hub.stats.dropped_not_raw >= before + 50       # the quiet handle got none
+        assert all(p["mode"] == "TORQUE" for p in wam.snapshot()["pucks"].values())
+        engaged_at = time.monotonic()
+        said = failsafe.engage()
+        report = failsafe.report
+        assert report.safety_mode == "ACTIVE" and report.safety_demoted and not report.failures
+        assert "idled every puck" in said and "Shift+Activate" in said
+        deadline = time.monotonic() + 2
+        while not wam.events("pucks_idle") and time.monotonic() < deadline:
+            time.sleep(0.005)
+        idle = wam.events("pucks_idle")
+        assert idle and idle[0]["t"] >= engaged_at
+        while wam.snapshot()["safety_mode"] != "IDLE" and time.monotonic() < deadline:
+            time.sleep(0.005)
+        snapshot = wam.snapshot()
+        assert {p["mode"] for p in snapshot["pucks"].values()} == {"IDLE"} and snapshot["safety_mode"] == "IDLE"
+    finally:
+        sys.setswitchinterval(switch)
+        failsafe.close()
+        talker.shutdown()
+        wam.stop()
+        wam_bus.shutdown()

@@ -340,3 +340,33 @@ def test_rate_limit_history_is_dropped_when_the_backend_was_deactivated_between_
 
     result = loop.run(Step(), 1)
     assert result.fault is None or result.fault.quantity != "torque_rate"
+
+
+def test_the_torque_rate_limit_holds_across_loops_on_one_backend():
+    """The command a backend holds is the one the *last* loop sent, whichever loop that
+    was (an episode's, the hold between episodes, the next episode's)."""
+    arm = _arm()
+    first, second = ControlLoop(arm, DYN), ControlLoop(arm, DYN)
+    assert first.run(GravityCompensation(DYN), 10).ok
+    np.testing.assert_array_equal(arm.held_command, arm.sent[-1])
+    jump = np.zeros((10, 7))
+    jump[:, 1] = 0.3 * robot.TORQUE_LIMIT[1]
+    result = second.run(Scripted(jump), 10)     # another loop: it starts from the first's torque
+    assert result.fault.quantity == "torque_rate" and result.fault.tick == 0
+    assert arm.held_command is None             # the fault idled the arm: nothing held
+    assert second.run(GravityCompensation(DYN), 5).ok and first.run(GravityCompensation(DYN), 5).ok
+
+
+def test_until_ends_a_run_cleanly_after_the_tick_it_says_so():
+    arm = _arm()
+    loop = ControlLoop(arm, DYN)
+    calls = []
+
+    def until():
+        calls.append(arm.ticks)
+        return len(calls) == 7
+
+    result = loop.run(GravityCompensation(DYN), 1000, until=until)
+    assert result.ok and result.ticks_run == 7 and result.stats.ticks == 7 and len(arm.sent) == 7
+    assert arm.is_active and arm.held_command is not None     # still holding the last command
+    assert len(calls) == 7                                     # asked once per tick, after its write

@@ -23,6 +23,7 @@ from wamctl.probe import (
     parse_cyclictest,
     unavailable,
 )
+from wamctl.probestream import CyclictestStream, SessionProbe, nearest_rank_us, next_release
 
 MS = 1_000_000
 PERIOD_US = 2000
@@ -229,3 +230,81 @@ def test_cyclictest_starts_at_the_next_full_second_with_a_tenth_to_spare():
 def test_bad_probe_settings_are_rejected(kwargs):
     with pytest.raises(ValueError):
         HostProbe(**kwargs)
+
+
+# -- the session's probe, read as it runs --------------------------------------------------------
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.integers(0, 9 * MS), min_size=1, max_size=60), st.integers(0, 2 * MS - 1))
+def test_cyclictest_lines_give_each_wake_up_its_time_skips_included(latenesses, offset):
+    """A simulated cyclictest thread (absolute deadlines, missed release points skipped)
+    prints only n:c:lateness; the stream rebuilds every wake-up's time exactly."""
+    period = 2 * MS
+    first = 7 * 10**9 + offset + period
+    stream = CyclictestStream(first, period, (0, 1))
+    release = first
+    for c, late in enumerate(latenesses):
+        wake = release + late
+        assert stream.parse(f"{0:8d}:{c:8d}:{late:8d}\n") == (wake, late, 0)
+        release += period
+        while wake > release:          # cyclictest: while (now > next) next += interval
+            release += period
+    assert stream.passed(1) == release and not stream.broken
+    assert next_release(0, 2 * period, period) == 2 * period and next_release(0, 0, period) == period
+
+
+def test_a_stream_that_skips_a_cycle_says_so_and_other_lines_are_ignored():
+    stream = CyclictestStream(0, 2 * MS, (0,))
+    assert stream.parse("Thread 0 Interval: 2000\n") is None and stream.parse("# junk\n") is None
+    stream.parse("0:0:100\n")
+    stream.parse("0:2:100\n")
+    assert "skipped from cycle 1 to 2" in stream.broken
+
+
+def test_the_nearest_rank_matches_the_histogram_percentile():
+    rng = np.random.default_rng(1)
+    ns = rng.integers(0, 3 * MS, 1000)
+    histogram, beyond = _split(ns // 1000)
+    assert nearest_rank_us(ns, 99.0) == lateness_percentile(histogram, beyond, 99.0)
+    assert math.isnan(nearest_rank_us(np.zeros(0, dtype=np.int64), 99.0))
+
+
+@needs_fifo
+@pytest.mark.parametrize("tool", ["cyclictest", "python"])
+def test_a_session_probe_cuts_windows_out_of_one_stream(tool):
+    if tool == "cyclictest" and shutil.which("cyclictest") is None:
+        pytest.skip("cyclictest (rt-tests) not installed")
+    with SessionProbe(0.002, priority=10, tool=tool) as probe:
+        time.sleep(1.2)                       # cyclictest starts on the next full second
+        reports = []
+        for _ in range(2):
+            start = time.monotonic_ns()
+            probe.open(start)
+            time.sleep(0.2)
+            end = time.monotonic_ns()
+            reports.append((start, end, probe.window(end)))
+            time.sleep(0.1)                   # between windows: nothing kept but late wake-ups
+        since = probe.since(reports[0][0], reports[-1][1])
+    for start, end, report in reports:
+        assert report.tool == tool and not report.errors, report.errors
+        assert report.start_ns == start and report.end_ns == end
+        # one wake-up per thread per period in the window (release points skipped only lower it)
+        threads = len(probe.cpus) if tool == "cyclictest" else 1
+        assert 0 < report.samples <= threads * (0.2 / 0.002 + 1)
+        assert math.isfinite(report.p99_us) and report.p99_us <= report.max_us
+        w = report.wakeups
+        assert ((w[:, 0] >= start) & (w[:, 0] <= end)).all() and (w[:, 1] > 200_000).all()
+        # on the loop's grid, 250 µs ahead of its k T + 500 µs
+        assert set(((w[:, 0] - w[:, 1]) // 1000 % 2000).tolist()) <= {250}
+    assert since.start_ns == reports[0][0] and since.end_ns == reports[-1][1]
+    assert len(since.wakeups) >= sum(len(r.wakeups) for _, _, r in reports)
+
+
+def test_a_session_probe_that_cannot_start_reports_every_window_as_uncovered(monkeypatch):
+    monkeypatch.setenv("PATH", "/nonexistent")
+    probe = SessionProbe(tool="cyclictest").start()
+    probe.open(time.monotonic_ns())
+    report = probe.window(time.monotonic_ns())
+    assert report.tool == "none" and "could not start" in report.errors[0]
+    probe.stop()

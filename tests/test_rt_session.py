@@ -82,7 +82,9 @@ def test_the_child_runs_alone_with_the_settings_asked_for(tmp_path):
         assert out["pid"] == runner.pid and out["threads"] == 1
         assert out["switch_interval"] == pytest.approx(2e-4) and out["backend"] == "failsafe-fake"
     # closed normally: the fail-safe was opened and closed, never engaged
-    assert marker.read_text().split() == ["opened", "closed"]
+    lines = marker.read_text().splitlines()
+    assert lines[0] == "opened" and lines[-1] == "closed" and "engaged" not in marker.read_text()
+    assert lines[1:-1] == [f"backend closed pid {out['pid']}"]    # the child closed its backend
 
 
 def test_operator_messages_cross_while_the_call_runs(tmp_path):
@@ -249,3 +251,156 @@ def test_the_bench_runner_checks_its_parameters():
         result = runner.run_episode(np.full(7, 0.1))   # lockstep here: deterministic
     assert result.info["stats"]["clock"] == "lockstep" and result.info["fault"] is None
     assert result.rewards.shape == (50,) and (result.rewards <= 0).all()
+
+
+# -- between episodes: the arm held, not left on its last torque ----------------------------------
+def _wall_fake(tmp_path, **spec):
+    """The fake arm on its own (wall) clock, as hardware: the child holds it between calls."""
+    marker = tmp_path / "failsafe.txt"
+    return SessionSpec("loop_fakes:FailsafeArm", {"marker": str(marker), "period": 0.002, "lockstep": False},
+                       "loop_fakes:make_probe_runner", priority=20, probe=None, **spec), marker
+
+
+def test_between_calls_the_child_holds_the_arm_where_the_episode_left_it(tmp_path):
+    spec, _ = _wall_fake(tmp_path)
+    with RealtimeRunner(spec) as runner:
+        assert runner.call("run_briefly", 50) == {"fault": None, "active": True}
+        first = runner.commands()
+        time.sleep(0.3)
+        later = runner.commands()
+        assert runner._beat[HB_ARMED] == 1        # the hold's loop runs, watched like any loop
+    # 0.3 s at 500 Hz: ~150 commands went out between the two calls (without the hold: none)
+    assert later["count"] - first["count"] >= 50 and later["active"]
+    np.testing.assert_allclose(later["q"], first["q"], atol=1e-6)          # held still
+    np.testing.assert_allclose(later["last"], first["last"], atol=1e-6)    # with the torque in force
+
+
+def test_without_standby_the_child_leaves_the_arm_alone_between_calls(tmp_path):
+    spec, _ = _wall_fake(tmp_path, standby=False)
+    with RealtimeRunner(spec) as runner:
+        runner.call("run_briefly", 50)
+        first = runner.commands()
+        time.sleep(0.1)
+        assert runner.commands()["count"] == first["count"]
+
+
+def test_a_fault_of_the_hold_between_calls_stops_the_arm_and_is_reported(tmp_path):
+    spec, marker = _wall_fake(tmp_path)
+    seen = []
+    with RealtimeRunner(spec, notify=seen.append) as runner:
+        runner.call("run_briefly", 20)
+        runner.call("fail_in", 30)              # 30 ticks into the hold that follows
+        time.sleep(0.3)
+        after = runner.commands()
+        faults = runner.standby_faults
+    assert not after["active"]                  # the loop idled the arm
+    assert [f["quantity"] for f in faults] == ["puck_silent"] and faults[0]["wall_ns"] > 0
+    assert any("between episodes, the hold of the arm stopped" in text for text in seen)
+    assert "engaged" not in marker.read_text()  # nothing died: the child handled it
+
+
+def test_a_child_spinning_in_a_tick_is_killed_and_the_arm_made_safe(tmp_path):
+    spec, marker = _fake(tmp_path)
+    with RealtimeRunner(spec) as runner:
+        backstop = threading.Timer(120, lambda: os.kill(runner.pid, signal.SIGKILL))
+        backstop.start()
+        try:
+            with pytest.raises(LoopProcessError, match="running without ticking"):
+                runner.call("spin_in_a_tick", 20)
+        finally:
+            backstop.cancel()
+    assert marker.read_text().count("engaged") == 1
+
+
+class _Task:
+    """What the watcher reads of the child, scripted."""
+
+    def __init__(self, state, cpu):
+        self._state, self._cpu = state, cpu
+
+    def state(self):
+        return self._state
+
+    def cpu_ns(self):
+        return self._cpu
+
+
+@pytest.mark.parametrize("state, ran, stale, verdict", [
+    ("S", 0, 50, "asleep in a tick, state S"),           # blocked: a hang
+    ("D", 0, 50, "asleep in a tick, state D"),
+    ("R", 9, 50, "running without ticking"),             # on the CPU 9 of the 10 ms watched
+    ("R", 1, 50, ""),                                     # runnable, not given the CPU: wait
+    ("R", 1, 260, "kept off its CPU by the host"),        # ... but not for ever
+])
+def test_the_watcher_tells_a_hang_from_a_host_that_keeps_the_child_off_its_cpu(state, ran, stale, verdict):
+    runner = RealtimeRunner(SessionSpec("sim", SIM, "a:b"))
+    now = 10**12
+    last = now - stale * MS
+    suspect = (last, now - 10 * MS, 5 * MS)             # watched for 10 ms
+    got = runner._judge(_Task(state, 5 * MS + ran * MS), suspect, now)
+    assert (verdict in got) if verdict else got == ""
+
+
+def test_the_child_stops_the_arm_and_closes_its_backend_when_the_parent_dies(tmp_path):
+    """PR_SET_PDEATHSIG: the parent killed with -9 (no chance to clean up) -> SIGINT in the
+    child -> its hold's loop stops the arm (the damping stop, idle) -> the backend is closed."""
+    import subprocess
+    import sys
+
+    marker = tmp_path / "failsafe.txt"
+    spec = {"marker": str(marker), "period": 0.002, "lockstep": False}
+    script = "\n".join([
+        "import sys, time",
+        f"sys.path.insert(0, {os.path.dirname(__file__)!r})",
+        "from wamctl.rtsession import RealtimeRunner, SessionSpec",
+        f"spec = SessionSpec('loop_fakes:FailsafeArm', {spec!r}, 'loop_fakes:make_probe_runner',",
+        "                   priority=20, probe=None)",
+        "runner = RealtimeRunner(spec).start()",
+        "runner.call('run_briefly', 20)",
+        "print(runner.pid, flush=True)",
+        "time.sleep(600)"])
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        child = int(parent.stdout.readline())
+        time.sleep(0.1)                          # the child holds the arm now
+        parent.kill()
+        parent.wait(10)
+        deadline = time.monotonic() + 30
+        while "backend closed" not in marker.read_text() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert f"backend closed pid {child}" in marker.read_text()
+        deadline = time.monotonic() + 10
+        while os.path.exists(f"/proc/{child}") and time.monotonic() < deadline:
+            time.sleep(0.02)
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+
+
+def test_any_other_method_of_the_runner_is_called_in_the_child(tmp_path):
+    spec, _ = _fake(tmp_path)
+    with RealtimeRunner(spec) as runner:
+        assert runner.echo(1, two=2)["args"] == (1,) and runner.echo(1, two=2)["kwargs"] == {"two": 2}
+        with pytest.raises(AttributeError):
+            runner.no_such_method()
+        with pytest.raises(AttributeError):
+            getattr(runner, "_private")  # noqa: B009 - the lookup itself is what is tested
+
+
+# -- which runner for a run --------------------------------------------------------------------------
+def test_episode_runner_runs_lockstep_in_process_and_the_wall_clock_in_a_child(tmp_path):
+    from wamctl.rtsession import episode_runner
+
+    factory = "loop_fakes:make_probe_runner"
+    with episode_runner({"backend": {"name": "sim", "period": 0.002, "realtime": False}}, factory=factory) as runner:
+        assert not isinstance(runner, RealtimeRunner) and runner.echo()["pid"] == os.getpid()
+    opened = []
+    with episode_runner({"backend": {"name": "sim", "realtime": False}}, factory=factory,
+                        on_backend=opened.append) as runner:
+        assert opened == [runner.backend] and runner.backend.is_active is False
+    assert opened[0].lifecycle.value == "closed"
+    config = {"backend": {"name": "loop_fakes:FailsafeArm", "marker": str(tmp_path / "m.txt"), "period": 0.002}}
+    with episode_runner(config, factory=factory, priority=20, probe=None) as runner:
+        assert isinstance(runner, RealtimeRunner) and runner.echo()["pid"] == runner.pid != os.getpid()
+    with episode_runner({"backend": None}, factory="loop_fakes:make_probe_runner") as runner:
+        assert runner.backend is None

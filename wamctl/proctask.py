@@ -31,6 +31,8 @@ class Task:
         self.pid = int(pid)
         self._stat = self._open(f"/proc/{pid}/stat")
         self._schedstat = self._open(f"/proc/{pid}/schedstat")
+        #: no such process when opened (where procfs exists)
+        self._gone = self._stat is None and os.path.isdir("/proc/self")
 
     @staticmethod
     def _open(path: str) -> int | None:
@@ -42,7 +44,7 @@ class Task:
     def _fields(self) -> list[str] | None:
         """The fields of ``stat`` after the command name (index 0 = state); None: gone."""
         if self._stat is None:
-            return []
+            return None if self._gone else []
         try:
             text = os.pread(self._stat, 1024, 0).decode()
         except OSError:    # ESRCH: the process is gone
