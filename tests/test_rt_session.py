@@ -404,3 +404,21 @@ def test_episode_runner_runs_lockstep_in_process_and_the_wall_clock_in_a_child(t
         assert isinstance(runner, RealtimeRunner) and runner.echo()["pid"] == runner.pid != os.getpid()
     with episode_runner({"backend": None}, factory="loop_fakes:make_probe_runner") as runner:
         assert runner.backend is None
+
+
+def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
+    """What `wamctl teach --backend can` runs in its loop process, here on the real-time sim:
+    the move to the start pose, the arm held while the parent speaks, then the recording."""
+    from wamctl import robot
+
+    spec = SessionSpec("sim", SIM, "wamctl.teachsession:make_teach_runner", priority=20)
+    with RealtimeRunner(spec) as runner:
+        moved = runner.call("to_start")
+        if moved.fault is not None:     # only a stall the probe saw as the host's is acceptable
+            assert moved.info["fault"]["cause"] == "host", moved.info["fault"]
+            return
+        assert moved.max_error < 0.01 and "host_probe" in moved.info
+        taken = runner.call("record", 0.2)
+    q = taken.recording["q"]
+    assert q.shape == (100, 7) and taken.recording["times"].shape == (100,)
+    np.testing.assert_allclose(q[0], robot.START, atol=0.01)     # it started where the move ended

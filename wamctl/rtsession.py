@@ -298,9 +298,12 @@ def _child_main(conn: Any, spec: SessionSpec, beat_buffer: Any) -> None:
                                              f"{type(err).__name__}: {err}"), traceback.format_exc()))
             del reply, message, args, kwargs
             gc.collect()   # between episodes, never in a tick (the collector is off otherwise)
-    except (EOFError, BrokenPipeError, KeyboardInterrupt):
-        pass   # the parent is gone or the operator stopped: close the backend below
+    except (EOFError, OSError, KeyboardInterrupt):
+        pass   # the parent is gone (EOF, a reset pipe) or the operator stopped: close the backend below
     finally:
+        # closing idles the arm: neither a second Ctrl-C nor the parent's death (SIGINT) may cut it short
+        with contextlib.suppress(ValueError, OSError):
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
         loop.set_heartbeat(None)
         try:
             close = getattr(runner, "close", None)
