@@ -9,7 +9,11 @@ faults
     E-stop, Shift-idle, bus-off and a garbage burst (CAN backend against the
     virtual WAM). Each row: detected, ticks from injection to the fault
     (acceptance: <= 2), whether any executed tick is missing from the log
-    (``data_lost``), the operator's message.
+    (``data_lost``), the operator's message. The row ``loop_killed_can``
+    sends ``kill -9`` to the real-time loop process in the middle of a CAN
+    motion (the emulator and the bus in processes of their own) and reports
+    ``latency_ms``, kill to every puck IDLE on the emulator, each trial
+    (acceptance: <= 10 ms; :mod:`wamctl.campaign.loop_kill`).
 fuzz
     ``--fuzz-frames`` random and malformed frames into the CAN receive path
     (crashes, and whether every frame was counted in the statistics), plus
@@ -37,6 +41,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 from rich.console import Console
@@ -61,21 +66,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help=f"kill -9 / resume trials of `wamctl learn ballcup` (default "
                              f"{MIN_KILL9_TRIALS})")
     parser.add_argument("--quick", action="store_true",
-                        help="a smoke run: 10^4 fuzz frames and 3 kill -9 trials (the acceptance "
-                             "criteria on counts are then reported as not met)")
+                        help="a smoke run: 10^4 fuzz frames, 3 kill -9 trials of learn and 2 of the loop "
+                             "process (the acceptance criteria on counts are then reported as not met)")
     parser.add_argument("--seed", type=int, default=0, help="seed of fuzzing and kill moments")
     parser.add_argument("--skip", action="append", choices=SECTIONS, default=[],
                         help="leave a section out (repeatable)")
     parser.set_defaults(func=run)
 
 
-def _faults(err: Console) -> list[dict[str, Any]]:
-    from ..campaign import can_faults, loop_faults
+def _faults(err: Console, quick: bool = False) -> list[dict[str, Any]]:
+    import functools
+
+    from ..campaign import can_faults, loop_faults, loop_kill
     from ..dynamics import ArmDynamics
 
     dynamics = ArmDynamics()
     rows = []
-    for scenario in (*loop_faults.SCENARIOS, *can_faults.SCENARIOS):
+    killed = functools.partial(loop_kill.loop_killed_can, trials=2 if quick else loop_kill.TRIALS)
+    scenarios: list[Callable[[ArmDynamics], Any]] = [*loop_faults.SCENARIOS, *can_faults.SCENARIOS, killed]
+    for scenario in scenarios:
         outcome = scenario(dynamics)
         rows.append(outcome.as_dict())
         err.print(f"  {outcome.name}: " + (f"skipped ({outcome.skipped})" if outcome.skipped else
@@ -114,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
     with SocketAudit() as audit:
         if "faults" not in args.skip:
             err.print("[bold]faults[/bold]: injected on the sim and CAN backends")
-            report["faults"] = _faults(err)
+            report["faults"] = _faults(err, args.quick)
         if "fuzz" not in args.skip:
             err.print(f"[bold]fuzz[/bold]: {frames} frames into the CAN receive path")
             report["fuzz"] = _fuzz(args, frames)
@@ -147,6 +156,9 @@ def acceptance(report: dict[str, Any], frames: int, trials: int) -> dict[str, bo
         out["every_fault_detected_within_2_ticks"] = bool(rows) and all(r["passed"] for r in rows)
         out["no_fault_row_skipped"] = all(not r.get("skipped") for r in report["faults"])
         out["no_data_lost"] = bool(rows) and not any(r["data_lost"] for r in rows)
+        killed = [r for r in rows if r.get("latency_target_ms") is not None]
+        if killed:
+            out["loop_killed_pucks_idle_within_10ms"] = all(r["passed"] for r in killed)
     fuzz = report.get("fuzz")
     if fuzz is not None:
         ran = fuzz.get("crashes") is not None
@@ -189,6 +201,9 @@ def _tables(console: Console, report: dict[str, Any]) -> None:
                           "-" if r["data_lost"] is None else ("YES" if r["data_lost"] else "no"))
             if r["skipped"] or r["problems"]:
                 notes.append(f"{r['name']}: {r['skipped'] or '; '.join(r['problems'])}")
+            if r.get("latency_ms"):
+                notes.append(f"{r['name']}: kill -> pucks IDLE " + ", ".join(f"{v:.2f}" for v in r["latency_ms"])
+                             + f" ms (target {r['latency_target_ms']:g} ms)")
             for message in r.get("preempted") or []:
                 notes.append(f"{r['name']}: run again, a fault came before the injection: {message}")
         console.print(table)
