@@ -225,7 +225,11 @@ class PoseHold:
         T_i [s]: ``K_i = K_p / T_i`` [N m/(rad s)]; the error decays in a few T_i.
     integral_limit : array_like, shape (7,)
         Clamp of the integral torque [N m] (anti-windup; default 5 % of the
-        joint's torque limit: enough for an unmodelled tool, never a fight).
+        joint's torque limit plus the joint's dry friction
+        :data:`wamctl.robot.FRICTION`, which the hold has no feed-forward for:
+        enough to break the wrist's stiction under an unmodelled tool, never a
+        fight; the wrist pucks' 2-5 N m limits made 5 % alone smaller than the
+        friction it has to overcome).
 
     Attributes
     ----------
@@ -247,7 +251,7 @@ class PoseHold:
         self.kp = _gain("kp", kp)
         self.kd = _gain("kd", kd)
         self.ki = self.kp / float(integral_time)
-        self.integral_limit = _gain("integral_limit", 0.05 * robot.TORQUE_LIMIT
+        self.integral_limit = _gain("integral_limit", 0.05 * robot.TORQUE_LIMIT + robot.FRICTION
                                     if integral_limit is None else integral_limit)
         self._gravity = np.array(dynamics.gravity(self.q0))
         self.error = np.zeros(robot.N_JOINTS)

@@ -10,7 +10,11 @@ control period are
 * an increment of the warning counters ``mjWARN_BADQACC``, ``mjWARN_BADQPOS``,
   ``mjWARN_BADQVEL`` (MuJoCo keeps the counters through its own reset), and
 * a non-finite entry in ``qpos``, ``qvel`` or ``qacc`` (with auto-reset off),
-* simulation time running backwards (the reset sets it to zero).
+* simulation time running backwards (the reset sets it to zero),
+* a speed in ``qvel`` beyond :data:`MAX_SPEED`: a diverging integrator passes
+  through finite but absurd states before MuJoCo's own threshold (1e10) trips,
+  and a destabilised string whipped the wrist to 494 rad within one 2 ms period,
+  which the safety monitor would otherwise report as a position fault.
 """
 from __future__ import annotations
 
@@ -24,6 +28,12 @@ _WATCHED = (
     (mujoco.mjtWarning.mjWARN_BADQPOS, "position (QPOS)"),
     (mujoco.mjtWarning.mjWARN_BADQVEL, "velocity (QVEL)"),
 )
+
+
+#: No body of these scenes moves this fast (a 25 kg arm's joints reach a few rad/s,
+#: a whipped string segment tens of rad/s) [rad/s or m/s]; beyond it the state is a
+#: blow-up, not motion.
+MAX_SPEED = 1.0e4
 
 
 class InstabilityMonitor:
@@ -72,6 +82,10 @@ class InstabilityMonitor:
                 bad = np.flatnonzero(~np.isfinite(values))
                 where = f"{name}[{int(bad[0])}]" if bad.size else f"a huge value in {name}"
                 return f"non-finite {where}" if bad.size else where
+        qvel = self._data.qvel
+        if qvel @ qvel > MAX_SPEED * MAX_SPEED:
+            dof = int(np.argmax(np.abs(qvel)))
+            return f"a speed of {abs(qvel[dof]):.3g} at {self._dof_name(dof)} (beyond {MAX_SPEED:.0e})"
         time = self._data.time
         if time < self._time:
             return f"simulation time ran backwards ({self._time:.6f} s -> {time:.6f} s)"
