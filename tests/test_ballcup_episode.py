@@ -221,7 +221,9 @@ def test_a_rollout_lost_in_every_attempt_stops_the_run():
 
 def test_the_hold_integral_is_what_brings_the_arm_to_y0():
     """Cross-check of the hardware start: a plain PD hold of y0 sags by several
-    mrad under the cup and ball; the integral hold ends within the tolerance."""
+    mrad under the cup and ball; the integral hold (with its friction compensation:
+    the joints' dry friction makes the loop creep slowly) is within the start
+    tolerance after 5 s."""
     from wamctl.controllers import JointTracking, PoseHold, TrajectoryReference
     from wamctl.loop import ControlLoop
 
@@ -235,9 +237,9 @@ def test_the_hold_integral_is_what_brings_the_arm_to_y0():
             loop = ControlLoop(sim, ArmDynamics())
             hold = (JointTracking(loop.dynamics, TrajectoryReference(dmp.y0[None, :])) if name == "pd"
                     else PoseHold(loop.dynamics, dmp.y0))
-            loop.run(hold, 1500).raise_for_fault()       # 3 s
+            loop.run(hold, 2500).raise_for_fault()       # 5 s
             errors[name] = float(np.max(np.abs(sim.read().q - dmp.y0)))
-    assert errors["pd"] > 3e-3 and errors["pi"] < 0.5e-3, errors
+    assert errors["pd"] > 3e-3 and errors["pi"] < EpisodeSettings().start_tolerance, errors
 
 
 def test_the_hardware_start_waits_for_the_ball_to_hang_below_the_cup():
@@ -337,6 +339,7 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
 
     can = pytest.importorskip("can")
     from wamctl.drivers.can import CanBackend, MujocoArm, VirtualWam
+    from wamctl.drivers.sim.arm import BallAssistant
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -352,7 +355,9 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     # a light string (5 segments, no string contacts): the emulator thread shares this
     # process and a shared host; what is tested is where the episode's ball comes from
     light = BallCupConfig(n_segments=5, string_contacts=False)
-    physics = MujocoArm(scene=build_spec(light), q0=robot.START, period=period)
+    # the lab assistant steadies the ball once the arm is still at the start (the faithful,
+    # lightly damped string would swing for ~13 s, all of it exposed to this host's stalls)
+    physics = MujocoArm(scene=build_spec(light), q0=robot.START, period=period, assistant=BallAssistant())
     # the emulated operator presses Shift+Activate after a fault (a stall of this busy host
     # in the start phase is retried, and the retry waits for the pendant)
     wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address, auto_activate=0.2).start()

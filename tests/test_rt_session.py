@@ -420,8 +420,10 @@ def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
         if moved.fault is not None:     # only a stall the probe saw as the host's is acceptable
             assert moved.info["fault"]["cause"] == "host", moved.info["fault"]
             return
-        assert moved.max_error < 0.01 and "host_probe" in moved.info
+        # SL's gains against the joints' dry friction leave up to f / Kp (0.04 rad at J7)
+        assert moved.max_error < 0.01 + float(np.max(robot.FRICTION / robot.KP_SL)) and "host_probe" in moved.info
         taken = runner.call("record", 0.2)
     q = taken.recording["q"]
     assert q.shape == (100, 7) and taken.recording["times"].shape == (100,)
-    np.testing.assert_allclose(q[0], robot.START, atol=0.01)     # it started where the move ended
+    # it started where the move ended (within SL's gains against the dry friction, f / Kp)
+    np.testing.assert_array_less(np.abs(q[0] - robot.START), 0.01 + robot.FRICTION / robot.KP_SL)

@@ -230,6 +230,18 @@ class PoseHold:
         enough to break the wrist's stiction under an unmodelled tool, never a
         fight; the wrist pucks' 2-5 N m limits made 5 % alone smaller than the
         friction it has to overcome).
+    friction_compensation : float
+        Fraction of the model's dry friction (:data:`wamctl.robot.FRICTION`)
+        pushed in the direction of the error, ``c F tanh(e / e_f)`` [N m]
+        (default 0.8: under-compensation, the safe side when the real friction
+        is lower; Armstrong-Hélouvry, Dupont & Canudas de Wit, Automatica
+        30(7), 1994, §5). Without it the wrist, whose SL gain (2.5 N m/rad at
+        J7) is small beside its 0.1 N m friction, creeps under the integral in
+        a 20 s oscillation of ±4 mrad (damping ratio ~0.04) and never settles
+        within a 1 mrad start tolerance. 0 turns it off.
+    friction_band : float
+        ``e_f`` [rad]: the error over which the compensation fades in (a
+        smooth sign, so the hold does not chatter at the target).
 
     Attributes
     ----------
@@ -244,9 +256,16 @@ class PoseHold:
 
     def __init__(self, dynamics: ArmDynamics, q0: np.ndarray, kp: np.ndarray | float = robot.KP_SL,
                  kd: np.ndarray | float = robot.KD_SL, integral_time: float = 0.3,
-                 integral_limit: np.ndarray | float | None = None) -> None:
+                 integral_limit: np.ndarray | float | None = None, friction_compensation: float = 0.8,
+                 friction_band: float = 1e-3) -> None:
         if not integral_time > 0:
             raise ValueError(f"integral_time must be > 0 s, got {integral_time!r}")
+        if not 0.0 <= friction_compensation <= 1.0:
+            raise ValueError(f"friction_compensation must be in [0, 1], got {friction_compensation!r}")
+        if not friction_band > 0:
+            raise ValueError(f"friction_band must be > 0 rad, got {friction_band!r}")
+        self._friction = float(friction_compensation) * robot.FRICTION
+        self._friction_band = float(friction_band)
         self.q0 = np.array(q0, dtype=float).reshape(robot.N_JOINTS)
         self.kp = _gain("kp", kp)
         self.kd = _gain("kd", kd)
@@ -281,3 +300,7 @@ class PoseHold:
         np.multiply(self.kd, state.dq, out=work)
         tau_out -= work
         tau_out += self.integral
+        np.divide(e, self._friction_band, out=work)
+        np.tanh(work, out=work)
+        work *= self._friction
+        tau_out += work
