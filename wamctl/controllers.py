@@ -63,7 +63,8 @@ class Controller(Protocol):
 class Reference(Protocol):
     """A desired joint trajectory sampled per tick."""
 
-    def reset(self) -> None: ...
+    def reset(self) -> object:
+        """Rewind to tick 0 (what it returns, if anything, is ignored)."""
 
     def at(self, tick: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(q_d [rad], dq_d [rad/s], ddq_d [rad/s^2])`` for ``tick``, each shape (7,)."""

@@ -6,7 +6,10 @@ boundary, carrying the record of what happened.
 """
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from .safety import Fault, FaultRecord
 
 
 class WamError(Exception):
@@ -73,7 +76,7 @@ class SafetyFault(WamError):
         The last states and commands before the fault.
     """
 
-    def __init__(self, fault: Any, record: Any = None) -> None:
+    def __init__(self, fault: Fault, record: FaultRecord | None = None) -> None:
         super().__init__(str(fault))
         self.fault = fault
         self.record = record

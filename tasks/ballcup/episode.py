@@ -48,24 +48,28 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from wamctl import robot
 from wamctl.backend import Backend, JointState
-from wamctl.controllers import JointTracking
+from wamctl.controllers import Controller, JointTracking
 from wamctl.dmp import DMP
 from wamctl.dynamics import ArmDynamics
 from wamctl.episodes import EpisodeResult
 from wamctl.errors import BackendError, SafetyFault
 from wamctl.loop import ControlLoop, EpisodeLog, LoopResult
-from wamctl.safety import INTERRUPTED, TRANSIENT_FAULTS, SafetyLimits
+from wamctl.safety import INTERRUPTED, TRANSIENT_FAULTS, Fault, SafetyLimits
 
 from .kinematics import CupKinematics
 from .reward import ALPHA, ball_in_cup, rewards, rim_crossing
 from .scene import BallCupConfig
 from .world import TorqueNoise, WorldNoise, perturb_start
+
+if TYPE_CHECKING:
+    from wamctl.store import Demonstration
 
 #: Logged trajectories are stored in single precision (µrad resolution is plenty).
 LOG_DTYPE = np.float32
@@ -350,8 +354,8 @@ class BallCupEpisode:
         if backend.ball_position() is None:
             raise BackendError(f"backend {backend.name!r} reports no ball position; Ball-in-a-Cup "
                                f"needs one (sim: a scene with a body 'ball'; can: --ball-udp)")
-        reference: Any = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
-        controller: Any = JointTracking(self.dynamics, reference, **self._gains)
+        reference = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
+        controller: Controller = JointTracking(self.dynamics, reference, **self._gains)
         if rng is not None and self.world_noise is not None:
             controller = TorqueNoise(controller, self.world_noise.torque, rng)
         log = EpisodeLog.allocate(self.n_ticks)
@@ -370,7 +374,7 @@ class BallCupEpisode:
 
         return self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log), log
 
-    def _lose(self, lost: list[dict[str, Any]], phase: str, fault: Any, attempt: int) -> None:
+    def _lose(self, lost: list[dict[str, Any]], phase: str, fault: Fault, attempt: int) -> None:
         """Note an attempt lost to a transient fault and tell the operator."""
         lost.append({"attempt": attempt, "phase": phase, **fault.as_dict()})
         self.notify(f"attempt {attempt}/{self.settings.attempts} of this rollout lost in the {phase} "
@@ -391,8 +395,9 @@ class BallCupEpisode:
 
 
 
-def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | None = None,
-                      world_noise: WorldNoise | None = None) -> tuple[BallCupEpisode, Any]:
+def simulated_episode(demo: str | Path | Demonstration | None = None, hold: float = 1.0,
+                      physics_dt: float | None = None, world_noise: WorldNoise | None = None,
+                      ) -> tuple[BallCupEpisode, Demonstration]:
     """A lockstep simulator of the demonstration's scene and its episode runner.
 
     Parameters
@@ -411,8 +416,6 @@ def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | N
         On an opened sim backend (``episode.backend``; close it when done).
     demonstration : wamctl.store.Demonstration
     """
-    from pathlib import Path
-
     from wamctl.backend import create_backend
     from wamctl.store import Demonstration
 

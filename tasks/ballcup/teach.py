@@ -36,8 +36,9 @@ Peters report for their robot.
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import mujoco
 import numpy as np
@@ -45,6 +46,9 @@ import numpy as np
 from wamctl.backend import JointState
 
 from .scene import BALL_BODY, CUP_BODY, RIM_SITE
+
+if TYPE_CHECKING:
+    from wamctl.drivers.sim.backend import MujocoBackend
 
 
 def minimum_jerk(s: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -78,7 +82,7 @@ class Stroke:
             raise ValueError(f"stroke displacement must be 3 finite numbers [m], got {self.displacement!r}")
 
 
-def _vector3(values: Any) -> tuple[float, float, float]:
+def _vector3(values: Iterable[float]) -> tuple[float, float, float]:
     x, y, z = (float(v) for v in values)
     return x, y, z
 
@@ -220,7 +224,7 @@ class VirtualHand:
     gains : HandGains, optional
     """
 
-    def __init__(self, backend: Any, script: HandScript = BALLCUP_SCRIPT,
+    def __init__(self, backend: MujocoBackend, script: HandScript = BALLCUP_SCRIPT,
                  gains: HandGains | None = None) -> None:
         for needed in ("model", "data", "apply_wrench", "clear_wrenches"):
             if not hasattr(backend, needed):

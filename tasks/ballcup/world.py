@@ -25,13 +25,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol, TypeGuard
 
 import mujoco
 import numpy as np
 
 from wamctl import robot
-from wamctl.backend import JointState
+from wamctl.backend import Backend, JointState
+from wamctl.controllers import Controller
+
+if TYPE_CHECKING:
+    from numpy.typing import ArrayLike
+
 
 #: Named profiles for ``--world-noise``.
 PROFILES: tuple[str, ...] = ("off", "lab")
@@ -93,12 +98,28 @@ class WorldNoise:
         raise ValueError(f"unknown world-noise profile {name!r}; known: {', '.join(PROFILES)}")
 
 
-def perturb_start(backend: Any, q0: np.ndarray, noise: WorldNoise, rng: np.random.Generator) -> None:
+class Simulator(Protocol):
+    """What :func:`perturb_start` needs of a backend: a resettable MuJoCo world."""
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+
+    def reset(self, q: np.ndarray | None = None, dq: np.ndarray | None = None) -> JointState: ...
+
+
+def is_simulator(backend: Backend) -> TypeGuard[Simulator]:
+    """Whether ``backend`` is a simulation that :func:`perturb_start` can reset."""
+    return callable(getattr(backend, "reset", None)) and hasattr(backend, "model") and hasattr(backend, "data")
+
+
+def perturb_start(backend: Backend, q0: np.ndarray, noise: WorldNoise, rng: np.random.Generator) -> None:
     """Reset the simulation to a jittered start with the ball swaying (sim only).
 
     Draws the start jitter (7 values) and the swing (2 angles, 2 rates), in
     that order, from ``rng``.
     """
+    if not is_simulator(backend):
+        raise TypeError(f"world noise is simulated; backend {backend.name!r} has no MuJoCo world to reset")
     jitter = noise.start_jitter * rng.standard_normal(robot.N_JOINTS)
     angle = noise.swing_angle * rng.standard_normal(2)
     rate = noise.swing_rate * rng.standard_normal(2)
@@ -125,7 +146,7 @@ class TorqueNoise:
         One draw of 7 values per tick.
     """
 
-    def __init__(self, controller: Any, sigma: Any, rng: np.random.Generator) -> None:
+    def __init__(self, controller: Controller, sigma: ArrayLike, rng: np.random.Generator) -> None:
         self.controller = controller
         self.sigma = np.asarray(sigma, dtype=float).reshape(robot.N_JOINTS)
         self.rng = rng

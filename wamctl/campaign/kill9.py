@@ -62,11 +62,19 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:   # the fault hooks import the loop only when a campaign asks for them
+    from _typeshed import FileDescriptorLike
+
+    from ..backend import JointState
+    from ..controllers import Controller
+    from ..loop import EpisodeLog, LoopResult
 
 #: Rollouts per kill -9 trial (each ~0.4 s in the simulation).
 ROLLOUTS = 5
@@ -166,7 +174,7 @@ def install_faults() -> None:
 
         calls, fail_from, real_fsync = [0], int(enospc), os.fsync
 
-        def fsync(fd: Any) -> None:
+        def fsync(fd: FileDescriptorLike) -> None:
             calls[0] += 1
             if calls[0] >= fail_from:
                 raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -181,13 +189,14 @@ def install_faults() -> None:
         rollout, tick = (int(x) for x in nan.split(":"))
         real_run, movements = ControlLoop.run, [-1]   # rollout 0's movement is number 0
 
-        def run(self: Any, controller: Any, n_ticks: int, *, on_tick: Any = None,
-                log: Any = None) -> Any:
+        def run(self: ControlLoop, controller: Controller, n_ticks: int, *,
+                on_tick: Callable[[int, JointState], None] | None = None,
+                log: EpisodeLog | None = None, until: Callable[[], bool] | None = None) -> LoopResult:
             if log is not None and on_tick is not None:
                 movements[0] += 1
                 if movements[0] == rollout:
                     controller = NonFinite(controller, tick, joint=4)
-            return real_run(self, controller, n_ticks, on_tick=on_tick, log=log)
+            return real_run(self, controller, n_ticks, on_tick=on_tick, log=log, until=until)
 
         ControlLoop.run = run  # type: ignore[method-assign]
 
