@@ -1,6 +1,8 @@
 """One Ball-in-a-Cup rollout: determinism, the shipped demo's near miss, faults, the hardware start."""
 from __future__ import annotations
 
+import logging
+
 import numpy as np
 import pytest
 
@@ -178,6 +180,21 @@ def test_a_transient_fault_repeats_the_rollout_with_the_same_parameters(imitatio
     assert lost["attempt"] == 1 and lost["phase"] == "movement" and lost["quantity"] == "late_reply"
     assert len(said) == 1 and "same parameters again" in said[0]
     np.testing.assert_array_equal(result.rewards, imitation.rewards)
+
+
+def test_a_lost_attempt_is_a_warning_of_the_episode_logger_by_default(caplog):
+    """Without a ``notify``, the operator's sentence goes through logging (stderr under
+    the command line, an application's own handlers otherwise), never a bare print."""
+    ep, _ = simulated_episode()
+    try:
+        glitch(ep.backend, lambda n: n == 400)
+        with caplog.at_level(logging.WARNING, logger="wamctl"):
+            result = ep.run_episode(ep.dmp.get_params())
+    finally:
+        ep.backend.close()
+    assert not result.failed and len(result.info["lost_attempts"]) == 1
+    (record,) = [r for r in caplog.records if r.name == "wamctl.tasks.ballcup.episode"]
+    assert record.levelno == logging.WARNING and "same parameters again" in record.getMessage()
 
 
 def test_any_fault_in_the_start_phase_is_retried():

@@ -6,6 +6,7 @@ computes a success figure of its own.
 from __future__ import annotations
 
 import io
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,8 @@ import numpy as np
 from .episodes import EpisodeResult
 from .store import atomic_write_bytes
 from .summary import RECENT_WINDOW, RunSummary
+
+log = logging.getLogger(__name__)
 
 
 def plot_run(summary: RunSummary, path: str | Path, title: str = "Ball-in-a-Cup",
@@ -116,8 +119,12 @@ class RichProgress:
         self.progress.stop()
 
     def notify(self, message: str) -> None:
-        """An operator message, printed above the bars."""
-        self.console.print(f"wamctl: {message}", markup=False, style="yellow")
+        """An operator message: a warning of this module's logger.
+
+        While the bars are live, rich catches what is written to ``sys.stderr`` (the
+        command line's log handler writes there at each record) and prints it above them.
+        """
+        log.warning("%s", message)
 
     def update(self, index: int, episode: EpisodeResult, summary: RunSummary) -> None:
         best = np.nanmax(summary.returns)

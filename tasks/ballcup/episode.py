@@ -45,6 +45,7 @@ caused by all of it (its reward-to-go is the return at every step).
 """
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -75,10 +76,12 @@ if TYPE_CHECKING:
 LOG_DTYPE = np.float32
 
 
-def _stderr(message: str) -> None:
-    import sys
+log = logging.getLogger(__name__)
 
-    print(f"wamctl: {message}", file=sys.stderr, flush=True)
+
+def _warn(message: str) -> None:
+    """The operator's messages when nobody asked for them elsewhere: a warning of this module."""
+    log.warning("%s", message)
 
 
 @dataclass(frozen=True)
@@ -145,7 +148,8 @@ class BallCupEpisode:
     limits : SafetyLimits, optional
         The loop's safety limits (default from :mod:`wamctl.robot`).
     notify : callable, optional
-        Receives a sentence for the operator when an attempt is lost (default: stderr).
+        Receives a sentence for the operator when an attempt is lost (default: a
+        warning through this module's logger, ``logging.getLogger(__name__)``).
     world_noise : WorldNoise, optional
         The simulated lab's noise (:mod:`~wamctl.tasks.ballcup.world`), applied to
         rollouts that get a ``world_seed``; needs a simulator (``reset``).
@@ -173,7 +177,7 @@ class BallCupEpisode:
         self._gains: dict[str, Any] = {k: np.asarray(v, dtype=float) for k, v in
                                        (("kp", self.settings.kp), ("kd", self.settings.kd)) if v is not None}
         self._ball = np.full((self.n_ticks + 1, 3), np.nan)
-        self.notify = notify or _stderr
+        self.notify = notify or _warn
         if world_noise is not None and not callable(getattr(backend, "reset", None)):
             raise ValueError(f"world noise is simulated; backend {backend.name!r} is a real world "
                              f"(it has no reset)")

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import sys
 from typing import Any
@@ -50,6 +51,8 @@ from ..controllers import JointTracking, TrajectoryReference
 from ..dynamics import ArmDynamics
 from ..errors import ConfigError
 from ..probe import PROBES
+
+log = logging.getLogger(__name__)
 
 #: Swing amplitude [rad] and frequency [Hz] of the benchmark reference.
 SWING_AMPLITUDE = 0.25
@@ -203,12 +206,12 @@ def run(args: argparse.Namespace) -> int:
                               "period_s": period}
     amplitude = np.full(robot.N_JOINTS, SWING_AMPLITUDE)
     if args.realtime:
-        err.print(f"wall clock: {n_ticks} ticks at {1 / period:.0f} Hz ({args.seconds:g} s) "
-                  f"in the real-time process, host probe beside it ...")
+        log.info("wall clock: %d ticks at %.0f Hz (%g s) in the real-time process, host probe beside it ...",
+                 n_ticks, 1 / period, args.seconds)
         spec = SessionSpec(args.backend, options, f"{__name__}:make_swing_runner",
                            {"seconds": args.seconds, "spin": args.spin}, priority=args.priority,
                            probe=None if args.probe == "none" else args.probe)
-        with RealtimeRunner(spec, notify=lambda text: err.print(f"wamctl: {text}")) as runner:
+        with RealtimeRunner(spec, notify=lambda text: log.warning("%s", text)) as runner:
             episode = runner.run_episode(amplitude)
             grant = runner.ready.get("realtime", {})
             seen = runner.last_probe
@@ -225,15 +228,15 @@ def run(args: argparse.Namespace) -> int:
                 (seen.start_ns, seen.end_ns), slack_ns=round(period * 1e9))
         report["realtime_errors"] = list(grant.get("errors", []))
     if args.backend == "sim":
-        err.print("lockstep: the same controller, as fast as possible ...")
+        log.info("lockstep: the same controller, as fast as possible ...")
         lockstep_ticks = n_ticks if not args.realtime else min(n_ticks, 5000)
         with create_backend("sim", **{**options, "realtime": False}) as sim:
             loop = ControlLoop(sim)
-            log = EpisodeLog.allocate(lockstep_ticks)
+            ticks_log = EpisodeLog.allocate(lockstep_ticks)
             swing = SwingTracking(loop.dynamics, lockstep_ticks, period)
-            lock = loop.run(swing, lockstep_ticks, log=log)
+            lock = loop.run(swing, lockstep_ticks, log=ticks_log)
         lockstep = _summary(lock.stats.as_dict(), None if lock.fault is None else lock.fault.as_dict(),
-                            tracking_error(log, swing))
+                            tracking_error(ticks_log, swing))
         if args.realtime:
             report["lockstep"] = {k: lockstep[k] for k in ("ticks", "compute_us", "tick_us",
                                                           "tracking_error_rad", "fault")}

@@ -12,7 +12,10 @@ frame one client sends reaches every other client on the same channel::
 
 The hub binds 127.0.0.1 only: nothing it relays leaves the machine. It prints
 the ``CAN_CONFIG`` line for the other terminals on stdout and runs until
-Ctrl-C or SIGTERM, then prints its statistics (JSON) on stderr. Lines
+Ctrl-C or SIGTERM, then prints its statistics (JSON) on stderr (stdout is the
+line other programs read). Its notices (where it listens, each client coming
+and going, ignored input) are log lines on stderr: ``wamctl -q hub`` keeps only
+warnings and errors, ``wamctl hub --quiet`` only the clients' lines out. Lines
 ``error CHANNEL CLASS`` on its stdin put an error frame of SocketCAN class
 CLASS (hex, e.g. 040 = bus-off) on a channel. See
 ``wamctl.drivers.can.hub`` for the protocol.
@@ -33,6 +36,8 @@ from ..errors import ConfigError
 from .common import number_in
 
 log = logging.getLogger(__name__)
+#: Clients coming and going (``--quiet`` leaves them out).
+clients = log.getChild("clients")
 
 #: SCHED_FIFO priority asked for (libbarrett's control loop runs at 50): a bus
 #: must not be what makes a reply miss its deadline on a busy machine.
@@ -52,7 +57,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--channel", default="can0",
                         help="channel named in the printed config (any name opens its own bus; "
                              "default can0)")
-    parser.add_argument("--quiet", action="store_true", help="do not log clients coming and going")
+    # its own dest: a subcommand's default would overwrite the global -q's count (dest quiet)
+    parser.add_argument("--quiet", dest="quiet_clients", action="store_true",
+                        help="do not log clients coming and going (wamctl -q hub: no notices at all)")
     parser.add_argument("--no-rt", dest="rt", action="store_false",
                         help=f"do not ask for SCHED_FIFO {RT_PRIORITY} (default: ask, as the control "
                              f"loop does)")
@@ -82,24 +89,13 @@ def _stdin_commands(hub: Any) -> None:
             log.warning("ignored %r: the only command is 'error CHANNEL CLASS'", line.strip())
 
 
-def _setup_logging() -> None:
-    """One line per event on stderr, ``wamctl hub: ...`` (once per process)."""
-    if not log.handlers:
-        handler = logging.StreamHandler(sys.stderr)
-        handler.setFormatter(logging.Formatter("wamctl hub: %(message)s"))
-        log.addHandler(handler)
-        log.setLevel(logging.INFO)
-        log.propagate = False
-
-
 def run(args: argparse.Namespace) -> int:
     hub_module = importlib.import_module("wamctl.drivers.can.hub")   # a driver: reached by name
     if not hub_module.CHANNEL_NAME.match(args.channel):
         raise ConfigError("use letters, digits and _.:- (at most 32)", source="--channel",
                           value=args.channel)
-    _setup_logging()
     try:
-        hub = hub_module.CanHub(args.port, log=None if args.quiet else log.info)
+        hub = hub_module.CanHub(args.port, log=None if args.quiet_clients else clients.info)
     except OSError as err:
         raise ConfigError(f"cannot listen on {hub_module.LOOPBACK}:{args.port} ({err.strerror or err}); "
                           f"is another hub running there? Choose another --port (0 = any free one)",
@@ -107,18 +103,19 @@ def run(args: argparse.Namespace) -> int:
     scheduling = _request_fifo(RT_PRIORITY) if args.rt else "SCHED_OTHER (--no-rt)"
     config = hub.python_can_config(args.channel)
     connection = {k: config[k] for k in ("host", "port", "tcp_tune")}
-    log.info("a CAN bus on %s:%d (socketcand protocol, %s); in each other terminal:",
-             hub_module.LOOPBACK, hub.port, scheduling)
-    print(f"export CAN_CONFIG='{json.dumps(connection)}'", flush=True)
-    log.info("then -i socketcand -c %s (or put \"interface\"/\"channel\" in CAN_CONFIG: %s)",
-             args.channel, json.dumps(config))
-    threading.Thread(target=_stdin_commands, args=(hub,), name="hub-stdin", daemon=True).start()
     # stop cleanly (and print the statistics) on Ctrl-C or kill, also when started in the
-    # background, where the shell makes SIGINT ignored
+    # background, where the shell makes SIGINT ignored; set before the config line is
+    # printed: whoever reads it may stop the hub at once
     main_thread = threading.current_thread() is threading.main_thread()
     previous = (signal.signal(signal.SIGINT, signal.default_int_handler),
                 signal.signal(signal.SIGTERM, signal.default_int_handler)) if main_thread else None
     try:
+        log.info("a CAN bus on %s:%d (socketcand protocol, %s); in each other terminal:",
+                 hub_module.LOOPBACK, hub.port, scheduling)
+        print(f"export CAN_CONFIG='{json.dumps(connection)}'", flush=True)
+        log.info("then -i socketcand -c %s (or put \"interface\"/\"channel\" in CAN_CONFIG: %s)",
+                 args.channel, json.dumps(config))
+        threading.Thread(target=_stdin_commands, args=(hub,), name="hub-stdin", daemon=True).start()
         hub.serve_forever()
     except KeyboardInterrupt:
         pass
@@ -127,5 +124,5 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(signal.SIGINT, previous[0])
             signal.signal(signal.SIGTERM, previous[1])
         hub.close()
-        log.info("%s", json.dumps(hub.stats.as_dict()))
+        print(json.dumps(hub.stats.as_dict()), file=sys.stderr, flush=True)   # the result
     return 0

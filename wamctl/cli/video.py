@@ -1,14 +1,16 @@
 """Frames of a Ball-in-a-Cup rollout for ``wamctl play --video``: the camera, a caption, progress."""
 from __future__ import annotations
 
+import logging
 import os
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigError
+
+log = logging.getLogger(__name__)
 
 
 class FrameGrabber:
@@ -83,7 +85,7 @@ class FrameGrabber:
         if not self.frames:
             raise ConfigError("no frame was rendered (the rollout was shorter than one frame)", field="--video")
         frames = np.stack(self.frames)
-        print(f"wamctl play: encoding {len(self.frames)} frames to {path} ...", file=sys.stderr)
+        log.info("encoding %d frames to %s ...", len(self.frames), path)
         if path.suffix.lower() == ".gif":
             data = iio.imwrite("<bytes>", frames, extension=".gif", duration=1000.0 / fps, loop=0)
         else:
