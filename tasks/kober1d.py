@@ -12,8 +12,9 @@ transformation (:meth:`Kober1DTask.positive_rewards` is the identity).
 One difference to the Matlab script: it loops over ``rt = 0:dt:T`` and so
 integrates 201 Euler steps (1.005 s) and averages 201 rewards; here the episode
 has the DMP's T = 200 steps, so the zero-weight return is 0.765 instead of the
-script's 0.766 (reference ``power-and-baselines.md`` §1.2, §1.6: PoWER reaches
-≈ 0.93 within 1000 rollouts).
+script's 0.766. The script runs 1000 rollouts, one per iteration, with exploration
+variance 4000 per parameter; PoWER reaches a return of about 0.93 there
+(``tests/test_power_kober1d.py`` checks this port against it).
 """
 from __future__ import annotations
 

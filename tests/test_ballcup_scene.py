@@ -112,8 +112,8 @@ def _swing(model: mujoco.MjModel, dynamics: ArmDynamics, amplitude: np.ndarray, 
     return None, peak
 
 
-#: Violent swings: twice the shoulder/elbow/wrist-pitch amplitudes of the
-#: stability study (ballcup-models.md §6.1), and all seven joints at 90 % of
+#: Violent swings: twice the shoulder/elbow/wrist-pitch amplitudes of the string's
+#: stability swing test (joints 2/4/6 at q0 + [0.35, 0.5, 0.3] sin(2π 1.2 t)), and all seven joints at 90 % of
 #: their velocity limits (capped at 0.6 rad) at 1 Hz.
 SWINGS = {
     "j246_x2_1.2Hz": (2.0 * np.array([0, 0.35, 0, 0.5, 0, 0.3, 0]), 1.2),

@@ -1,6 +1,7 @@
 """Kober's 1-D demo task (the one shipped with matlab_PoWER), with our DMP and PoWER.
 
-Task (reference/power-and-baselines.md §1.2): a 1-D DMP with 10 basis functions, never
+Task (as Kober's matlab_PoWER sample scripts set it up, ``matlab_PoWER.zip`` from
+jenskober.de/code.php, with Schaal's ``dcp.m``): a 1-D DMP with 10 basis functions, never
 fitted (s = 1), y0 = 0, g = 1, T = 1 s, dt = 0.005, θ0 = 0; dcp.m's ``run`` is called
 201 times and the reward after each call is r = exp(-|1 - y|); the return is their mean.
 Our rollout has rows 0..200; y after dcp.m's 201st call is one more Euler step from row

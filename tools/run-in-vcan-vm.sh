@@ -12,7 +12,7 @@
 #         Run it from the project root, as root (QEMU's TCG needs no KVM, the
 #         apt steps need root).  CMD runs there, as root, with this shell's
 #         exported environment, after vcan0..vcanN-1 are up, e.g.
-#           PYTHONPATH=$PWD tools/run-in-vcan-vm.sh /work/venv/bin/python -m pytest -m vcan -q
+#           PYTHONPATH=$PWD tools/run-in-vcan-vm.sh .venv/bin/python -m pytest -m vcan -q
 # Exit:   CMD's own exit status; 125 when the VM could not be set up or never
 #         reported one (boot failure, timeout).
 # Cost:   first use installs qemu-system-x86, busybox-static, kmod, udev via apt

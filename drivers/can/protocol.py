@@ -221,7 +221,8 @@ def motor_properties(version: int) -> dict[str, int]:
     Raises
     ------
     UnsupportedFirmwareError
-        For versions below 65, whose numbering differs (see the reference tables).
+        For versions below 65, whose numbering differs (libbarrett's
+        ``src/products/property_list.cpp`` has those tables).
     """
     if version < MIN_MOTOR_FIRMWARE:
         raise UnsupportedFirmwareError(

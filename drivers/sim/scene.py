@@ -25,7 +25,10 @@ import mujoco
 STAND_SCENE: Path = Path(__file__).resolve().parent / "scenes" / "stand.xml"
 
 #: Largest physics step chosen automatically [s]; the arm with its armature is
-#: stable at 2 ms, a string needs 1 ms (shared/reference/ballcup-models.md §6.3).
+#: stable at 2 ms, a string of light segments needs 1 ms: at 2 ms MuJoCo flagged
+#: the chain unstable (``mjWARN_BADQACC``) in swing tests of the kind
+#: ``tests/test_ballcup_scene.py`` runs (tiny-inertia chains are touchy: the rope
+#: models of MuJoCo issues #263 and #1212 put damping and armature on every joint).
 MAX_AUTO_PHYSICS_DT = 1e-3
 
 #: Relative tolerance for "the physics step divides the control period".

@@ -14,8 +14,9 @@ Per rollout (:meth:`BallCupEpisode.run_episode`):
    with the integral dropped: the arm's state is then the simulator's reset.
 2. **The movement.** The DMP stepper is the reference of
    :class:`~wamctl.controllers.JointTracking` (SL gains, inverse-dynamics
-   feed-forward from the *arm-only* Pinocchio model: the controller knows the
-   arm, not the string, dependencies.md pitfall 11), under the loop's safety
+   feed-forward from the *arm-only* Pinocchio model: a real controller knows the
+   arm, not the string, and feeding MuJoCo's whole ``qfrc_bias``, the string's
+   reaction included, back as feed-forward makes the string diverge), under the loop's safety
    limits; then the DMP's goal is held for :attr:`EpisodeSettings.hold` so the
    ball can fly on into (or past) the cup.
 3. **The reward** from the logged paths: the ball from ``backend.ball_position()``

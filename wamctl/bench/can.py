@@ -341,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
     n_cycles = max(1, int(args.seconds / args.period))
     faults: list[dict[str, Any]] = []
     # Both ends share one interpreter here: without a short GIL switch interval
-    # a reply waits up to 5 ms for the emulator thread to yield (control-loop.md).
+    # a reply waits up to 5 ms (Python's default sys.getswitchinterval()) for the emulator thread to yield.
     switch_interval = sys.getswitchinterval()
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
     timer = None

@@ -57,7 +57,8 @@ log = logging.getLogger(__name__)
 #: Swing amplitude [rad] and frequency [Hz] of the benchmark reference.
 SWING_AMPLITUDE = 0.25
 SWING_FREQUENCY = 0.5
-#: Targets from the issue (benchmark, not timed tests).
+#: The real-time path's targets at 500 Hz (2 ms period): compute and release lateness
+#: p99 within 5 % of the period, overruns under 0.1 % (a benchmark, never a timed test).
 TARGET_COMPUTE_P99_US = 100.0
 TARGET_LATENESS_P99_US = 100.0
 TARGET_OVERRUN_FRACTION = 0.001

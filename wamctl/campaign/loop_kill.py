@@ -36,7 +36,7 @@ import numpy as np
 from ..dynamics import ArmDynamics
 from .outcome import FaultOutcome
 
-#: The bound of the issue: pucks IDLE within 10 ms of the kill.
+#: The bound: pucks IDLE within 10 ms of the kill (five control periods at 500 Hz).
 TARGET_MS = 10.0
 #: Trials per row, and when in the swing the kill comes [s].
 TRIALS = 5

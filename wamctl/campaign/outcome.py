@@ -1,6 +1,6 @@
 """One row of the fault table, and how a run is judged against the design.
 
-For every injected fault the design promises (issue 6, DESIGN.md "Safety"):
+For every injected fault the loop promises (the safety contract of :mod:`wamctl.loop`):
 
 1. *detected*: the loop's fault has the expected quantity/kind;
 2. within ``MAX_TICKS_TO_DETECT`` ticks of the injection, counted from the

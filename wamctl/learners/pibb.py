@@ -13,7 +13,10 @@ with eliteness h (10, as dmpbbo's "PI-BB"):
 returns give equal weights). With ``adapt_covariance`` the covariance follows
 :math:`\Sigma' = (1-\lambda)\Sigma + \lambda\sum_k P_k(\theta_k-\mu)(\theta_k-\mu)^\top`,
 its diagonal kept ≥ ``min_sigma``² — the low-pass filtered, bounded update of dmpbbo.
-Returns may have any sign. See ``reference/power-and-baselines.md`` §4.1.
+Returns may have any sign. Sources: F. Stulp and O. Sigaud, "Path integral policy
+improvement with covariance matrix adaptation", ICML 2012 (arXiv:1206.4621), and dmpbbo's
+implementation (github.com/stulp/dmpbbo, ``dmpbbo/bbo/updaters.py``: weighting "PI-BB",
+eliteness 10; ``UpdaterCovarAdaptation``).
 """
 from __future__ import annotations
 

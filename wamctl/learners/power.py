@@ -1,8 +1,13 @@
 r"""PoWER: Policy learning by Weighting Exploration with the Returns (Kober & Peters 2008).
 
-Follows Algorithm 1 and Eq. 8 of the NIPS 2008 paper and Kober's ``matlab_PoWER``
-samples 1 (per-step Q, constant variance) and 2 (return-based, adaptive variance);
-see ``reference/power-and-baselines.md`` §1.3, §1.4, §2.2.
+Follows Algorithm 1 and Eq. 8 of the NIPS 2008 paper (J. Kober and J. Peters, "Policy
+search for motor primitives in robotics", NIPS 21, pp. 849-856; the long form in Machine
+Learning 84(1-2):171-203, 2011) and the first two of Kober's ``matlab_PoWER`` sample
+scripts (``matlab_PoWER.zip``, linked from jenskober.de/code.php): sample 1 uses the
+per-step state-action value Q with a constant variance, sample 2 the return with an
+adaptive variance (estimated from the 100 best rollouts, clipped to [0.1, 10] times the
+initial one). Both keep every rollout and update from the 10 best of them, without
+likelihood-ratio weights.
 """
 from __future__ import annotations
 
