@@ -9,8 +9,9 @@ the half horizon H/2 on, while the squared accelerations before are minimised:
         - \\sum_{i=H/2+1}^{H} c_2\\,[(q_i - g)^2 + \\dot q_i^2],
     \\qquad c_1 = 1/100,\\; c_2 = 1000.
 
-Choices the paper leaves open (it gives neither dt nor H), stated here: T = 1 s, dt = 0.005 s, so H = 200 steps (the horizon of Kober's
-code); the policy is a 1-DoF DMP (:class:`wamctl.dmp.DMP`) with 10 basis
+Choices the paper leaves open (it gives neither dt nor H), stated here:
+T = 1 s, dt = 0.005 s, so H = 200 steps (the horizon of Kober's code); the
+policy is a 1-DoF DMP (:class:`wamctl.dmp.DMP`) with 10 basis
 functions from 0 to the fixed goal 1, θ0 = 0 (the DMP's own spring-damper
 reach); θ is the 10 weights. The policy *is* the DMP: the acceleration it
 outputs plus the exploration drives the joint directly (q̈ = DMP output + ε),
