@@ -352,7 +352,8 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     import socket
     import uuid
 
-    can = pytest.importorskip("can")
+    import can  # python-can: a core dependency
+
     from wamctl.drivers.can import CanBackend, MujocoArm, VirtualWam
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:

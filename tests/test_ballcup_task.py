@@ -72,10 +72,24 @@ def test_options_rebuild_the_same_task(task):
 
 def test_power_defaults_are_the_tuned_ones_and_blind_shares_their_sigma(task):
     from wamctl.tasks import _tuning
-    from wamctl.tasks.ballcup import power_hyper
 
     hyper = task.default_hyper("power")
     assert len(hyper["sigma"]) == 7 * 31
-    tuned = _tuning().get("ballcup", {}).get("power", {}).get("chosen")
-    assert hyper == (tuned if tuned else power_hyper(31))
+    tuned = _tuning()["ballcup"]["power"]["chosen"]       # shipped in tasks/tuning.json
+    assert tuned and hyper == tuned
     assert task.default_hyper("blind") == {"sigma": hyper["sigma"]}
+
+
+def test_without_a_tuning_entry_power_falls_back_to_the_paper_s_exploration(monkeypatch):
+    """A task file without a ``ballcup``/``power`` entry (a new demonstration being tuned)
+    gets PoWER with the paper's per-joint exploration for its own basis count."""
+    import wamctl.tasks as tasks_module
+    from wamctl.tasks.ballcup import power_hyper
+
+    monkeypatch.setattr(tasks_module, "_tuning", lambda: {})
+    fresh = tasks.load_task("ballcup")
+    try:
+        assert fresh.default_hyper("power") == power_hyper(31)
+        assert fresh.default_hyper("blind") == {"sigma": power_hyper(31)["sigma"]}
+    finally:
+        fresh.close()

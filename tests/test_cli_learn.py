@@ -183,14 +183,21 @@ def test_play_video_gif(tmp_path):
     assert (caption.max(axis=(1, 2, 3)) > 200).all() and (caption.min(axis=(1, 2, 3)) < 40).all()
 
 
-def test_mp4_without_ffmpeg_is_a_clear_error(capsys):
-    import importlib.util
+def test_play_video_mp4(tmp_path):
+    """The [video] extra (in [test]) writes MP4 through imageio-ffmpeg. (Without it the
+    command names the extra: tests/test_extras.py hides the module to check that.)"""
+    reason = _egl_available()
+    if reason is not None:
+        pytest.skip(f"EGL offscreen rendering unavailable: {reason}")
+    proc = _wamctl("play", str(DEFAULT_DEMO), "--video", "out.mp4", "--fps", "10", cwd=tmp_path)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    import imageio.v3 as iio
 
-    if importlib.util.find_spec("imageio_ffmpeg") or importlib.util.find_spec("av"):
-        pytest.skip("an mp4 writer is installed")
-    assert main(["play", str(DEFAULT_DEMO), "--video", "out.mp4"]) == 2
-    assert "ffmpeg" in capsys.readouterr().err
-    assert not Path("out.mp4").exists()
+    frames = iio.imread(tmp_path / "out.mp4", extension=".mp4")
+    info = json.loads(out)
+    assert frames.shape[0] == info["frames"] > 30 and frames.shape[1:3] == (480, 640)
+    assert frames.std() > 5 and (tmp_path / "out.mp4").read_bytes()[4:8] == b"ftyp"
 
 
 def test_teach_in_simulation_reproduces_the_built_in_demo(tmp_path, capsys):

@@ -1,17 +1,14 @@
-"""CAN rows of the campaign and fuzzing of the receive path (needs wamctl.drivers.can)."""
+"""CAN rows of the campaign and fuzzing of the receive path."""
 from __future__ import annotations
 
+import can
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-pytest.importorskip("wamctl.drivers.can")
-
-import can  # noqa: E402
-
-from wamctl.campaign import MAX_TICKS_TO_DETECT, can_faults, fuzz  # noqa: E402
-from wamctl.drivers.can import protocol as p  # noqa: E402
-from wamctl.dynamics import ArmDynamics  # noqa: E402
+from wamctl.campaign import MAX_TICKS_TO_DETECT, can_faults, fuzz
+from wamctl.drivers.can import protocol as p
+from wamctl.dynamics import ArmDynamics
 
 DYN = ArmDynamics()
 

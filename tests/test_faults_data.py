@@ -5,9 +5,6 @@ import pytest
 
 from wamctl.campaign import kill9
 
-pytestmark = pytest.mark.skipif(kill9.learn_available() is not None,
-                                reason=kill9.learn_available() or "")
-
 
 @pytest.mark.slow
 def test_kill9_trials_lose_nothing_and_resume_to_the_uninterrupted_run(tmp_path):

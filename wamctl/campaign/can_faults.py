@@ -34,8 +34,8 @@ no loop: start-up must refuse, naming puck 7, POLES and its value, before it
 writes anything but the wake-ups (no safety limits, no position, no torque).
 
 The driver is imported by name (``wamctl.drivers.can``, as the backend registry
-does) so the core keeps no import of a driver; without it the rows are
-skipped with the reason.
+does) so the core keeps no import of a driver. It ships with wamctl and python-can
+is a core dependency: a failing import is a bug, raised, never a skipped row.
 """
 from __future__ import annotations
 
@@ -84,15 +84,6 @@ RIG_PRIORITY = 50
 #: Start-up waits for the emulator (generous: a loaded host).
 RIG_OPTIONS = dict(zeroing="home", wake_time=0.02, probe_timeout=0.2, query_timeout=0.2,
                    activate_timeout=2.0)
-
-
-def driver_available() -> str | None:
-    """``None`` if ``wamctl.drivers.can`` and python-can import, else the reason."""
-    try:
-        importlib.import_module("wamctl.drivers.can")
-    except ImportError as err:
-        return f"the CAN driver is not available here: {err}"
-    return None
 
 
 class Trigger(Injector):
@@ -172,9 +163,6 @@ def _attempt(name: str, expected: str, controller: Callable[[CanRig], Controller
              joint: int | None = None, *, limits: SafetyLimits | None = None,
              **backend_options: Any) -> FaultOutcome:
     """Run the loop against a fresh rig with ``controller(rig)`` (which injects the fault)."""
-    reason = driver_available()
-    if reason is not None:
-        return FaultOutcome.skip(name, expected, reason)
     switch = sys.getswitchinterval()
     sys.setswitchinterval(SWITCH_INTERVAL)
     # both ends are threads of this process: as real-time threads (where permitted) a busy
@@ -290,9 +278,6 @@ def unknown_wrist(dynamics: ArmDynamics) -> FaultOutcome:
     """An arm whose puck 7 answers POLES = 8 (the gimbals): start-up refuses it, naming the
     puck, the property and the value, having written nothing but the wake-ups."""
     name, expected = "unknown_wrist", "unknown_wrist"
-    reason = driver_available()
-    if reason is not None:
-        return FaultOutcome.skip(name, expected, reason)
     from ..cli import report_error
 
     host = importlib.import_module("wamctl.drivers.can.host")

@@ -41,7 +41,7 @@ import numpy as np
 
 from .. import robot
 from ..backend import Status
-from .can_faults import CanRig, driver_available
+from .can_faults import CanRig
 
 #: The receive categories of CanStatistics; each frame lands in exactly one.
 RECEIVE_CATEGORIES = ("position_replies", "late_replies", "duplicate_replies", "implausible_replies",
@@ -187,9 +187,6 @@ def dispatcher(backend: Any) -> Any:
 
 def fuzz_dispatch(frames: int = 100_000, seed: int = 0) -> FuzzReport:
     """The bulk stage: ``frames`` frames into the CAN backend's receive path."""
-    reason = driver_available()
-    if reason is not None:
-        return FuzzReport(counted=False, skipped=reason)
     report = FuzzReport()
     kinds: Counter[str] = Counter()
     categories: Counter[str] = Counter()
@@ -248,9 +245,6 @@ def fuzz_live(frames: int = 2000, ticks: int = 100, seed: int = 1) -> FuzzReport
     besides the regular traffic. (A flood beyond what the bus can carry makes
     the replies late, and the backend rightly stops with ``late_reply``.)
     """
-    reason = driver_available()
-    if reason is not None:
-        return FuzzReport(counted=False, skipped=reason)
     report = FuzzReport()
     start = time.perf_counter()
     rig = CanRig()

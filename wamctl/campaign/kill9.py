@@ -54,7 +54,6 @@ over all trials.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import os
 import signal
@@ -125,12 +124,6 @@ class Kill9Report:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-def learn_available() -> str | None:
-    if importlib.util.find_spec("wamctl.cli.learn") is None:
-        return "`wamctl learn` is not installed here (wamctl.cli.learn)"
-    return None
 
 
 def _env(root: Path, **faults: str) -> dict[str, str]:
@@ -316,9 +309,6 @@ def run(trials: int = 10, seed: int = 0, rollouts: int = ROLLOUTS,
     damaged-record check (the disk-full and mid-rollout-fault checks always learn
     ballcup: they need its records and its control loop).
     """
-    reason = learn_available()
-    if reason is not None:
-        return Kill9Report(skipped=reason)
     rng = np.random.default_rng(seed)
     with tempfile.TemporaryDirectory(prefix="wamctl-kill9-", dir=workdir) as tmp:
         root = Path(tmp)

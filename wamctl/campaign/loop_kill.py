@@ -112,11 +112,7 @@ def trial(bus: dict[str, Any], wam: Any, period: float = 0.002) -> dict[str, Any
 def loop_killed_can(dynamics: ArmDynamics | None = None, trials: int = TRIALS) -> FaultOutcome:
     """The row (see the module docstring)."""
     name, expected = "loop_killed_can", "pucks_idle"
-    try:
-        importlib.import_module("wamctl.drivers.can")
-        process = importlib.import_module("wamctl.drivers.can.emulator.process")
-    except ImportError as err:
-        return FaultOutcome.skip(name, expected, f"the CAN driver is not available here: {err}")
+    process = importlib.import_module("wamctl.drivers.can.emulator.process")   # a driver: by name
     results: list[dict[str, Any]] = []
     problems: list[str] = []
     with process.shared_bus() as bus, \

@@ -119,10 +119,6 @@ class FaultOutcome:
         out["attempts"] = self.attempts
         return out
 
-    @classmethod
-    def skip(cls, name: str, expected: str, reason: str) -> FaultOutcome:
-        return cls(name, None, None, None, expected=expected, skipped=reason)
-
 
 #: Attempts per row when a fault trips before the injection (see ``FaultOutcome.preempted``).
 MAX_ATTEMPTS = 3
