@@ -115,3 +115,41 @@ def test_a_learning_run_s_operator_message_is_a_warning_above_the_bars(capsys, c
     err = capsys.readouterr().err
     assert err.count("wamctl: warning: the ball tracker lost the ball") == 1
     assert [r.levelno for r in caplog.records if r.name == "wamctl.report"] == [logging.WARNING]
+
+
+def test_emulate_s_log_lines_follow_stderr_when_the_command_runs_in_a_thread():
+    """``wamctl emulate`` in a thread (as tests run it) outlives the stream it began under."""
+    import io
+
+    from wamctl.cli import emulate as emulate_cli
+
+    saved = sys.stderr
+    first, second = io.StringIO(), io.StringIO()
+    sys.stderr = first
+    try:
+        with emulate_cli._StderrLog():
+            first.close()
+            sys.stderr = second          # logging's "--- Logging error ---" would go here too
+            logging.getLogger(emulate_cli.__name__).info("virtual WAM on can0")
+    finally:
+        sys.stderr = saved
+    assert second.getvalue() == "wamctl emulate: virtual WAM on can0\n"
+
+
+def test_no_handler_is_bound_to_the_stream_of_its_making():
+    """Every handler installed by the package is :class:`wamctl.cli.StderrHandler`."""
+    import ast
+
+    offenders = []
+    for top in ("wamctl", "drivers", "tasks"):
+        for path in sorted((PROJECT / top).rglob("*.py")):
+            rel = path.relative_to(PROJECT)
+            if rel.parts[:2] in (("wamctl", "drivers"), ("wamctl", "tasks")):
+                continue
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, ast.Call):
+                    func = node.func
+                    name = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+                    if name in ("StreamHandler", "basicConfig"):
+                        offenders.append(f"{rel}:{node.lineno}: {name}")
+    assert not offenders, "use wamctl.cli.StderrHandler:\n" + "\n".join(offenders)

@@ -147,8 +147,14 @@ class WamArgumentParser(argparse.ArgumentParser):
 
 
 # -- logging ---------------------------------------------------------------------------------
-class _StderrHandler(logging.StreamHandler):
-    """Writes to whatever ``sys.stderr`` is at the time (pytest's capture, a redirect)."""
+class StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time of each record.
+
+    ``logging.StreamHandler(sys.stderr)`` keeps the stream of the moment it was made:
+    a thread that logs after that stream was replaced and closed (a redirect that
+    ended, pytest's capture after a test) gets "I/O operation on closed file". Every
+    handler wamctl installs is this one.
+    """
 
     def __init__(self) -> None:
         super().__init__(sys.stderr)
@@ -193,9 +199,9 @@ def configure_logging(verbose: int = 0, quiet: int = 0) -> logging.Logger:
     level = min(max(logging.INFO + 10 * (quiet - verbose), logging.DEBUG), logging.ERROR)
     root = logging.getLogger("wamctl")
     for handler in list(root.handlers):
-        if isinstance(handler, _StderrHandler):
+        if isinstance(handler, StderrHandler):
             root.removeHandler(handler)
-    handler = _StderrHandler()
+    handler = StderrHandler()
     handler.setFormatter(PlainFormatter(verbose=verbose > 0))
     root.addHandler(handler)
     root.setLevel(level)
@@ -275,7 +281,7 @@ def report_error(err: BaseException) -> int:
 
     Raises ``err`` again if it is not one the command line handles (a bug).
     """
-    if not any(isinstance(h, _StderrHandler) for h in logging.getLogger("wamctl").handlers):
+    if not any(isinstance(h, StderrHandler) for h in logging.getLogger("wamctl").handlers):
         configure_logging()       # called outside main(): the message must still be seen
     if isinstance(err, (ConfigError, RunDirectoryError)):  # bad input: a file, field, value
         log.error("%s", err)

@@ -61,6 +61,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
+from . import StderrHandler
 from .common import add_can_arguments, non_negative_float, period_seconds, positive_float
 
 #: Keys of the pendant on a terminal.
@@ -227,7 +228,7 @@ class _StderrLog:
     """While the command runs: its and the emulator's lines on stderr, ``wamctl emulate: ...``."""
 
     def __enter__(self) -> _StderrLog:
-        self.handler = logging.StreamHandler(sys.stderr)
+        self.handler = StderrHandler()   # sys.stderr at each record: the command may run in a thread
         self.handler.setFormatter(logging.Formatter("wamctl emulate: %(message)s"))
         self.saved = []
         for name in (__name__, EMULATOR_LOGGER):
