@@ -153,3 +153,26 @@ def test_no_handler_is_bound_to_the_stream_of_its_making():
                     if name in ("StreamHandler", "basicConfig"):
                         offenders.append(f"{rel}:{node.lineno}: {name}")
     assert not offenders, "use wamctl.cli.StderrHandler:\n" + "\n".join(offenders)
+
+
+def test_quiet_hides_the_progress_bars_but_not_the_warnings(capsys):
+    from wamctl.report import RichProgress
+
+    for quiet, bar_shown in ((0, True), (1, False)):
+        configure_logging(quiet=quiet)
+        with RichProgress(total=2, description="learning ballcup") as progress:
+            progress.notify("the ball tracker lost the ball")
+        err = capsys.readouterr().err
+        assert ("learning ballcup" in err) is bar_shown
+        assert "wamctl: warning: the ball tracker lost the ball" in err
+    configure_logging()
+
+
+def test_bench_ballcup_is_silent_on_stderr_with_q(capsys):
+    arguments = ["bench", "ballcup", "--perturbations", "1", "--workers", "1"]
+    assert main(arguments) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out) and "draws" in err
+    assert main(["-q", *arguments]) == 0
+    out, err = capsys.readouterr()
+    assert json.loads(out) and err == ""

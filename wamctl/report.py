@@ -103,9 +103,11 @@ class RichProgress:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.console = Console(stderr=True)
+        from .cli.common import progress_shown
+
         self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
-                                 console=self.console, transient=False)
+                                 console=self.console, transient=False, disable=not progress_shown())
         self.task = self.progress.add_task(description, total=total, completed=done, status="")
         self.blind_task = (self.progress.add_task("blind baseline", total=blind, completed=blind_done, status="")
                            if blind else None)

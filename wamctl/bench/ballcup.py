@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from ..cli.common import positive_int
+from ..cli.common import positive_int, progress_shown
 
 #: Draws per process task (a unit of work for the pool).
 CHUNK = 20
@@ -169,7 +169,7 @@ def run(args: argparse.Namespace) -> int:
         sigma = args.sigma
     console = Console(stderr=True)
     with Progress(TextColumn("[bold]ballcup[/] draws"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console) as progress:
+                  console=console, disable=not progress_shown()) as progress:
         bar = progress.add_task("draws", total=args.perturbations + 1)
         report = measure(args.perturbations, sigma, args.seed, options, args.workers,
                          on_chunk=lambda n: progress.advance(bar, n))

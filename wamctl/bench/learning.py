@@ -51,7 +51,7 @@ from contextlib import ExitStack
 from pathlib import Path
 from typing import Any
 
-from ..cli.common import positive_int
+from ..cli.common import positive_int, progress_shown
 from ..errors import ConfigError
 from ..experiment import DEFAULT_N_EVAL, RunResult, make_specs, run_many, summarize_method
 
@@ -157,7 +157,8 @@ def run(args: argparse.Namespace) -> int:
     with ExitStack() as stack:
         executor = _executor(args, stack)  # before the progress thread starts (fork safety)
         with Progress(TextColumn(f"[bold]{args.task}[/]"), BarColumn(), MofNCompleteColumn(),
-                      TextColumn("runs"), TimeElapsedColumn(), console=console) as progress:
+                      TextColumn("runs"), TimeElapsedColumn(), console=console,
+                      disable=not progress_shown()) as progress:
             bar = progress.add_task("runs", total=len(specs))
             results = run_many(specs, executor, on_done=lambda _r: progress.advance(bar))
     wall = time.perf_counter() - start

@@ -127,7 +127,8 @@ class WamArgumentParser(argparse.ArgumentParser):
         group = self.add_argument_group("output")
         for flags, help_text in (
                 (("-v", "--verbose"), "more messages on stderr (debug; each line names its module)"),
-                (("-q", "--quiet"), "fewer messages on stderr: -q warnings and errors, -qq errors only")):
+                (("-q", "--quiet"),
+                 "fewer messages on stderr: -q warnings and errors (no progress bars), -qq errors only")):
             free = [f for f in flags if f not in self._option_string_actions]
             if free:
                 group.add_argument(*free, dest=flags[1][2:], action="count", default=self._verbosity_default,

@@ -24,6 +24,14 @@ from ..errors import ConfigError
 log = logging.getLogger(__name__)
 
 
+def progress_shown() -> bool:
+    """Whether progress bars are wanted: notices (INFO) of ``wamctl`` are shown.
+
+    ``wamctl -q`` hides the bars with the notices; results (JSON, tables) stay.
+    """
+    return logging.getLogger("wamctl").isEnabledFor(logging.INFO)
+
+
 def number_in(kind: type[int] | type[float], low: float | None = None, high: float | None = None,
               *, low_open: bool = False, unit: str = "") -> Callable[[str], Any]:
     """An argparse ``type=`` that parses a finite ``kind`` in ``[low, high]``.

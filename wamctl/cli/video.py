@@ -101,8 +101,11 @@ class VideoProgress:
         from rich.console import Console
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+        from .common import progress_shown
+
         self.progress = Progress(TextColumn("[bold]rendering[/] ticks"), BarColumn(), MofNCompleteColumn(),
-                                 TimeElapsedColumn(), console=Console(stderr=True), transient=False)
+                                 TimeElapsedColumn(), console=Console(stderr=True), transient=False,
+                                 disable=not progress_shown())
         self.task = self.progress.add_task("ticks", total=total)
         self.progress.start()
 
