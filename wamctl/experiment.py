@@ -32,6 +32,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:  # pragma: no cover
+    from wamctl.episodes import EpisodeRunner
     from wamctl.tasks import EpisodicTask
 
 #: Default number of log-spaced evaluation points on a learning curve.
@@ -137,7 +138,7 @@ def cached_task(name: str, options: tuple[tuple[str, Any], ...]) -> EpisodicTask
 
 
 @lru_cache(maxsize=8)
-def cached_runner(name: str, options: tuple[tuple[str, Any], ...]) -> Any:
+def cached_runner(name: str, options: tuple[tuple[str, Any], ...]) -> EpisodeRunner:
     # One runner (and, for a robot task, one simulator) per process, reused by its runs:
     # every rollout starts from a reset, so runs do not see each other.
     task = cached_task(name, options)

@@ -91,7 +91,11 @@ def _draws(job: tuple[dict[str, Any], list[float], int, list[int]]) -> list[dict
 
     options, sigma, seed, indices = job
     frozen = freeze_options(options)
+    from wamctl.tasks.ballcup.episode import BallCupEpisode
+
     task, runner = cached_task("ballcup", frozen), cached_runner("ballcup", frozen)
+    assert isinstance(runner, BallCupEpisode)   # ballcup's runner: the episode on its simulator
+    period = runner.backend.period
     theta0 = task.initial_params()
     per_param = np.repeat(np.asarray(sigma, dtype=float), task.structure().n_basis)
     noisy = options.get("world_noise") is not None
@@ -107,7 +111,7 @@ def _draws(job: tuple[dict[str, Any], list[float], int, list[int]]) -> list[dict
         cpu = time.process_time() - cpu
         out.append({"index": k, "return": result.ret, "success": bool(result.success),
                     "failed": bool(result.failed), "miss_m": result.info.get("miss_m"), "cpu_s": cpu,
-                    "simulated_s": result.info["ticks"] * runner.backend.period})
+                    "simulated_s": result.info["ticks"] * period})
     return out
 
 

@@ -12,6 +12,7 @@ from abc import abstractmethod
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import LearningError
 from ._common import as_sigma, block_features, check_rewards, positive, to_state
@@ -124,7 +125,7 @@ class ActionNoise:
     and get no gradient.
     """
 
-    def __init__(self, structure: PolicyStructure, sigma: Any) -> None:
+    def __init__(self, structure: PolicyStructure, sigma: ArrayLike) -> None:
         self.phi, self.scale = block_features(structure)      # (D, T, B)
         self.n_dims, self.n_steps, self.n_basis = self.phi.shape
         self.n_params = structure.n_params

@@ -4,6 +4,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ..errors import LearningError
 from .base import PolicyStructure, Sample
@@ -59,7 +60,7 @@ def reward_to_go(rewards: np.ndarray) -> np.ndarray:
     return np.cumsum(rewards[::-1])[::-1] / rewards.size
 
 
-def as_sigma(sigma: Any, n: int, name: str = "sigma") -> np.ndarray:
+def as_sigma(sigma: ArrayLike, n: int, name: str = "sigma") -> np.ndarray:
     """Exploration standard deviations, scalar or one per parameter, as shape (n,)."""
     s = np.array(sigma, dtype=float).reshape(-1)
     if s.size == 1:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._common import as_sigma, check_rewards
 from .base import Learner, PolicyStructure, Sample
@@ -29,7 +30,7 @@ class Blind(Learner):
     name = "blind"
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0) -> None:
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0) -> None:
         super().__init__(theta0, structure, seed)
         self.sigma = as_sigma(sigma, self.theta.size)
         self.n_asked = 0

@@ -33,9 +33,8 @@ Update :math:`\theta \leftarrow \theta + \alpha w` (ascent).
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._batch import ActionNoise, BatchLearner, noise_of
 from ._common import choice, episode_return, positive
@@ -99,7 +98,7 @@ class ENAC(BatchLearner):
     needs_features_length = True
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0,
                  batch_size: int | None = None, step_size: float = 0.1, baseline: str = "constant") -> None:
         n = np.size(theta0)
         super().__init__(theta0, structure, seed, DEFAULT_BATCH_FACTOR * n if batch_size is None else batch_size)

@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._batch import BatchLearner
 from ._common import as_sigma, episode_return, positive
@@ -59,9 +60,9 @@ class PIBB(BatchLearner):
     name = "pibb"
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0, batch_size: int = 10,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0, batch_size: int = 10,
                  eliteness: float = 10.0, adapt_covariance: bool = False, covariance_rate: float = 0.5,
-                 min_sigma: Any = None) -> None:
+                 min_sigma: ArrayLike | None = None) -> None:
         super().__init__(theta0, structure, seed, batch_size)
         sig = as_sigma(sigma, self.theta.size)
         self.covariance = np.diag(sig ** 2)

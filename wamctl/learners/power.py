@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._common import as_sigma, block_features, check_rewards, choice, episode_return, positive, reward_to_go, to_state
 from .base import Learner, PolicyStructure, Sample
@@ -111,7 +112,7 @@ class PoWER(Learner):
     needs_positive_rewards = True
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0, n_best: int = 10,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0, n_best: int = 10,
                  weighting: str | None = None, w_form: str | None = None, exploration: str = "episode",
                  adapt_variance: bool = False, n_variance: int = 100,
                  variance_clip: tuple[float, float] = (0.1, 10.0), min_importance: float = 1e-10) -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._batch import ActionNoise
 from ._common import check_rewards, choice, episode_return, positive, reward_to_go, to_state
@@ -47,7 +48,7 @@ class RWR(Learner):
     needs_positive_rewards = True
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0, n_best: int = 10,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0, n_best: int = 10,
                  weighting: str = "return") -> None:
         super().__init__(theta0, structure, seed)
         self.exploration = ActionNoise(self.structure, sigma)

@@ -23,9 +23,8 @@ Update :math:`\theta \leftarrow \theta + \alpha g` (ascent: the return is maximi
 """
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._batch import ActionNoise, BatchLearner, noise_of
 from ._common import choice, episode_return, positive
@@ -67,7 +66,7 @@ class VPG(BatchLearner):
     needs_features_length = True
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0, batch_size: int = 20,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0, batch_size: int = 20,
                  step_size: float = 0.01, estimator: str = "gpomdp") -> None:
         super().__init__(theta0, structure, seed, batch_size)
         self.exploration = ActionNoise(self.structure, sigma)
