@@ -64,12 +64,12 @@ def test_the_hub_logs_like_every_command_and_keeps_its_statistics():
     assert line.startswith("export CAN_CONFIG='")
     assert "wamctl: a CAN bus on 127.0.0.1:" in err and " opened can0" in err
     assert _statistics(err)["clients_connected"] == 1
-    _, err = _hub(hub_options=("--quiet",))                # only the clients' lines out
+    _, err = _hub(hub_options=("--quiet-clients",))        # only the clients' lines out
     assert "wamctl: a CAN bus on 127.0.0.1:" in err and " opened can0" not in err
     assert _statistics(err)["clients_connected"] == 1
-    _, err = _hub("-q")
-    assert "a CAN bus on" not in err and "opened" not in err      # -q: no notices at all
-    assert _statistics(err)["clients_connected"] == 1
+    for err in (_hub("-q")[1], _hub(hub_options=("--quiet",))[1]):   # wamctl -q hub, wamctl hub --quiet
+        assert "a CAN bus on" not in err and "opened" not in err       # no notices at all
+        assert _statistics(err)["clients_connected"] == 1
     _, err = _hub("-v")
     assert "wamctl.cli.hub.clients: " in err and "opened can0" in err
 

@@ -14,8 +14,9 @@ The hub binds 127.0.0.1 only: nothing it relays leaves the machine. It prints
 the ``CAN_CONFIG`` line for the other terminals on stdout and runs until
 Ctrl-C or SIGTERM, then prints its statistics (JSON) on stderr (stdout is the
 line other programs read). Its notices (where it listens, each client coming
-and going, ignored input) are log lines on stderr: ``wamctl -q hub`` keeps only
-warnings and errors, ``wamctl hub --quiet`` only the clients' lines out. Lines
+and going, ignored input) are log lines on stderr: ``wamctl hub -q`` (or
+``--quiet``, as every command) keeps only warnings and errors, ``--quiet-clients``
+leaves out only the clients' lines. Lines
 ``error CHANNEL CLASS`` on its stdin put an error frame of SocketCAN class
 CLASS (hex, e.g. 040 = bus-off) on a channel. See
 ``wamctl.drivers.can.hub`` for the protocol.
@@ -36,7 +37,7 @@ from ..errors import ConfigError
 from .common import number_in
 
 log = logging.getLogger(__name__)
-#: Clients coming and going (``--quiet`` leaves them out).
+#: Clients coming and going (``--quiet-clients`` leaves them out).
 clients = log.getChild("clients")
 
 #: SCHED_FIFO priority asked for (libbarrett's control loop runs at 50): a bus
@@ -57,9 +58,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--channel", default="can0",
                         help="channel named in the printed config (any name opens its own bus; "
                              "default can0)")
-    # its own dest: a subcommand's default would overwrite the global -q's count (dest quiet)
-    parser.add_argument("--quiet", dest="quiet_clients", action="store_true",
-                        help="do not log clients coming and going (wamctl -q hub: no notices at all)")
+    # -q/--quiet are every command's: only warnings and errors (the statistics stay)
+    parser.add_argument("--quiet-clients", action="store_true",
+                        help="do not log clients coming and going (the other notices stay)")
     parser.add_argument("--no-rt", dest="rt", action="store_false",
                         help=f"do not ask for SCHED_FIFO {RT_PRIORITY} (default: ask, as the control "
                              f"loop does)")
