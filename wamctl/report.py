@@ -6,6 +6,7 @@ computes a success figure of its own.
 from __future__ import annotations
 
 import io
+import logging
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,8 @@ import numpy as np
 from .episodes import EpisodeResult
 from .store import atomic_write_bytes
 from .summary import RECENT_WINDOW, RunSummary
+
+log = logging.getLogger(__name__)
 
 
 def plot_run(summary: RunSummary, path: str | Path, title: str = "Ball-in-a-Cup",
@@ -100,9 +103,11 @@ class RichProgress:
         from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
         self.console = Console(stderr=True)
+        from .cli.common import progress_shown
+
         self.progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                                  TextColumn("{task.fields[status]}"), TimeElapsedColumn(),
-                                 console=self.console, transient=False)
+                                 console=self.console, transient=False, disable=not progress_shown())
         self.task = self.progress.add_task(description, total=total, completed=done, status="")
         self.blind_task = (self.progress.add_task("blind baseline", total=blind, completed=blind_done, status="")
                            if blind else None)
@@ -116,8 +121,12 @@ class RichProgress:
         self.progress.stop()
 
     def notify(self, message: str) -> None:
-        """An operator message, printed above the bars."""
-        self.console.print(f"wamctl: {message}", markup=False, style="yellow")
+        """An operator message: a warning of this module's logger.
+
+        While the bars are live, rich catches what is written to ``sys.stderr`` (the
+        command line's log handler writes there at each record) and prints it above them.
+        """
+        log.warning("%s", message)
 
     def update(self, index: int, episode: EpisodeResult, summary: RunSummary) -> None:
         best = np.nanmax(summary.returns)

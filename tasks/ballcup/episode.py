@@ -14,8 +14,9 @@ Per rollout (:meth:`BallCupEpisode.run_episode`):
    with the integral dropped: the arm's state is then the simulator's reset.
 2. **The movement.** The DMP stepper is the reference of
    :class:`~wamctl.controllers.JointTracking` (SL gains, inverse-dynamics
-   feed-forward from the *arm-only* Pinocchio model: the controller knows the
-   arm, not the string, dependencies.md pitfall 11), under the loop's safety
+   feed-forward from the *arm-only* Pinocchio model: a real controller knows the
+   arm, not the string, and feeding MuJoCo's whole ``qfrc_bias``, the string's
+   reaction included, back as feed-forward makes the string diverge), under the loop's safety
    limits; then the DMP's goal is held for :attr:`EpisodeSettings.hold` so the
    ball can fly on into (or past) the cup.
 3. **The reward** from the logged paths: the ball from ``backend.ball_position()``
@@ -45,36 +46,43 @@ caused by all of it (its reward-to-go is the return at every step).
 """
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from wamctl import robot
 from wamctl.backend import Backend, JointState
-from wamctl.controllers import JointTracking
+from wamctl.controllers import Controller, JointTracking
 from wamctl.dmp import DMP
 from wamctl.dynamics import ArmDynamics
 from wamctl.episodes import EpisodeResult
 from wamctl.errors import BackendError, SafetyFault
 from wamctl.loop import ControlLoop, EpisodeLog, LoopResult
-from wamctl.safety import INTERRUPTED, TRANSIENT_FAULTS, SafetyLimits
+from wamctl.safety import INTERRUPTED, TRANSIENT_FAULTS, Fault, SafetyLimits
 
 from .kinematics import CupKinematics
 from .reward import ALPHA, ball_in_cup, rewards, rim_crossing
 from .scene import BallCupConfig
 from .world import TorqueNoise, WorldNoise, perturb_start
 
+if TYPE_CHECKING:
+    from wamctl.store import Demonstration
+
 #: Logged trajectories are stored in single precision (µrad resolution is plenty).
 LOG_DTYPE = np.float32
 
 
-def _stderr(message: str) -> None:
-    import sys
+log = logging.getLogger(__name__)
 
-    print(f"wamctl: {message}", file=sys.stderr, flush=True)
+
+def _warn(message: str) -> None:
+    """The operator's messages when nobody asked for them elsewhere: a warning of this module."""
+    log.warning("%s", message)
 
 
 @dataclass(frozen=True)
@@ -141,7 +149,8 @@ class BallCupEpisode:
     limits : SafetyLimits, optional
         The loop's safety limits (default from :mod:`wamctl.robot`).
     notify : callable, optional
-        Receives a sentence for the operator when an attempt is lost (default: stderr).
+        Receives a sentence for the operator when an attempt is lost (default: a
+        warning through this module's logger, ``logging.getLogger(__name__)``).
     world_noise : WorldNoise, optional
         The simulated lab's noise (:mod:`~wamctl.tasks.ballcup.world`), applied to
         rollouts that get a ``world_seed``; needs a simulator (``reset``).
@@ -169,7 +178,7 @@ class BallCupEpisode:
         self._gains: dict[str, Any] = {k: np.asarray(v, dtype=float) for k, v in
                                        (("kp", self.settings.kp), ("kd", self.settings.kd)) if v is not None}
         self._ball = np.full((self.n_ticks + 1, 3), np.nan)
-        self.notify = notify or _stderr
+        self.notify = notify or _warn
         if world_noise is not None and not callable(getattr(backend, "reset", None)):
             raise ValueError(f"world noise is simulated; backend {backend.name!r} is a real world "
                              f"(it has no reset)")
@@ -350,8 +359,8 @@ class BallCupEpisode:
         if backend.ball_position() is None:
             raise BackendError(f"backend {backend.name!r} reports no ball position; Ball-in-a-Cup "
                                f"needs one (sim: a scene with a body 'ball'; can: --ball-udp)")
-        reference: Any = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
-        controller: Any = JointTracking(self.dynamics, reference, **self._gains)
+        reference = self.dmp.stepper(np.asarray(params, dtype=float), noise=noise, eps_t=eps_t)
+        controller: Controller = JointTracking(self.dynamics, reference, **self._gains)
         if rng is not None and self.world_noise is not None:
             controller = TorqueNoise(controller, self.world_noise.torque, rng)
         log = EpisodeLog.allocate(self.n_ticks)
@@ -370,7 +379,7 @@ class BallCupEpisode:
 
         return self.loop.run(controller, self.n_ticks, on_tick=record_ball, log=log), log
 
-    def _lose(self, lost: list[dict[str, Any]], phase: str, fault: Any, attempt: int) -> None:
+    def _lose(self, lost: list[dict[str, Any]], phase: str, fault: Fault, attempt: int) -> None:
         """Note an attempt lost to a transient fault and tell the operator."""
         lost.append({"attempt": attempt, "phase": phase, **fault.as_dict()})
         self.notify(f"attempt {attempt}/{self.settings.attempts} of this rollout lost in the {phase} "
@@ -391,8 +400,9 @@ class BallCupEpisode:
 
 
 
-def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | None = None,
-                      world_noise: WorldNoise | None = None) -> tuple[BallCupEpisode, Any]:
+def simulated_episode(demo: str | Path | Demonstration | None = None, hold: float = 1.0,
+                      physics_dt: float | None = None, world_noise: WorldNoise | None = None,
+                      ) -> tuple[BallCupEpisode, Demonstration]:
     """A lockstep simulator of the demonstration's scene and its episode runner.
 
     Parameters
@@ -411,8 +421,6 @@ def simulated_episode(demo: Any = None, hold: float = 1.0, physics_dt: float | N
         On an opened sim backend (``episode.backend``; close it when done).
     demonstration : wamctl.store.Demonstration
     """
-    from pathlib import Path
-
     from wamctl.backend import create_backend
     from wamctl.store import Demonstration
 

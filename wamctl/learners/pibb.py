@@ -13,13 +13,17 @@ with eliteness h (10, as dmpbbo's "PI-BB"):
 returns give equal weights). With ``adapt_covariance`` the covariance follows
 :math:`\Sigma' = (1-\lambda)\Sigma + \lambda\sum_k P_k(\theta_k-\mu)(\theta_k-\mu)^\top`,
 its diagonal kept ≥ ``min_sigma``² — the low-pass filtered, bounded update of dmpbbo.
-Returns may have any sign. See ``reference/power-and-baselines.md`` §4.1.
+Returns may have any sign. Sources: F. Stulp and O. Sigaud, "Path integral policy
+improvement with covariance matrix adaptation", ICML 2012 (arXiv:1206.4621), and dmpbbo's
+implementation (github.com/stulp/dmpbbo, ``dmpbbo/bbo/updaters.py``: weighting "PI-BB",
+eliteness 10; ``UpdaterCovarAdaptation``).
 """
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._batch import BatchLearner
 from ._common import as_sigma, episode_return, positive
@@ -56,9 +60,9 @@ class PIBB(BatchLearner):
     name = "pibb"
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0, batch_size: int = 10,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0, batch_size: int = 10,
                  eliteness: float = 10.0, adapt_covariance: bool = False, covariance_rate: float = 0.5,
-                 min_sigma: Any = None) -> None:
+                 min_sigma: ArrayLike | None = None) -> None:
         super().__init__(theta0, structure, seed, batch_size)
         sig = as_sigma(sigma, self.theta.size)
         self.covariance = np.diag(sig ** 2)

@@ -1,14 +1,20 @@
 r"""PoWER: Policy learning by Weighting Exploration with the Returns (Kober & Peters 2008).
 
-Follows Algorithm 1 and Eq. 8 of the NIPS 2008 paper and Kober's ``matlab_PoWER``
-samples 1 (per-step Q, constant variance) and 2 (return-based, adaptive variance);
-see ``reference/power-and-baselines.md`` §1.3, §1.4, §2.2.
+Follows Algorithm 1 and Eq. 8 of the NIPS 2008 paper (J. Kober and J. Peters, "Policy
+search for motor primitives in robotics", NIPS 21, pp. 849-856; the long form in Machine
+Learning 84(1-2):171-203, 2011) and the first two of Kober's ``matlab_PoWER`` sample
+scripts (``matlab_PoWER.zip``, linked from jenskober.de/code.php): sample 1 uses the
+per-step state-action value Q with a constant variance, sample 2 the return with an
+adaptive variance (estimated from the 100 best rollouts, clipped to [0.1, 10] times the
+initial one). Both keep every rollout and update from the 10 best of them, without
+likelihood-ratio weights.
 """
 from __future__ import annotations
 
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from ._common import as_sigma, block_features, check_rewards, choice, episode_return, positive, reward_to_go, to_state
 from .base import Learner, PolicyStructure, Sample
@@ -106,7 +112,7 @@ class PoWER(Learner):
     needs_positive_rewards = True
 
     def __init__(self, theta0: np.ndarray, structure: PolicyStructure | None = None,
-                 seed: int | np.random.Generator | None = None, *, sigma: Any = 1.0, n_best: int = 10,
+                 seed: int | np.random.Generator | None = None, *, sigma: ArrayLike = 1.0, n_best: int = 10,
                  weighting: str | None = None, w_form: str | None = None, exploration: str = "episode",
                  adapt_variance: bool = False, n_variance: int = 100,
                  variance_clip: tuple[float, float] = (0.1, 10.0), min_importance: float = 1e-10) -> None:
