@@ -223,3 +223,47 @@ class ProbeRunner:
 
 def make_probe_runner(backend, config, notify):
     return ProbeRunner(backend, config, notify)
+
+
+class LossyEpisodes:
+    """An episode runner on a wall-clock arm whose every episode loses its first attempt.
+
+    The rewards are the closed-form ``reach`` task's (:class:`wamctl.tasks.TaskRunner`);
+    each episode first runs gravity compensation on the wall clock until an injected
+    backend fault (``puck_silent``) stops it (the lost attempt, told through ``notify``
+    as a real runner tells it), then the same parameters again, cleanly: the shape of
+    a Ball-in-a-Cup rollout that a host stall cost one attempt.
+    """
+
+    def __init__(self, backend, config, notify=None) -> None:
+        from wamctl.tasks import TaskRunner, load_task
+
+        self.backend, self._notify = backend, notify or (lambda text: None)
+        self.task = TaskRunner(load_task("reach"))
+
+    def _loop_run(self, ticks: int, fail_after: int | None):
+        from wamctl.clock import WallClock
+        from wamctl.controllers import GravityCompensation
+        from wamctl.loop import ControlLoop
+
+        self.backend.fail_at = None if fail_after is None else (self.backend.ticks + fail_after, "read", "puck_silent")
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        return loop.run(GravityCompensation(ArmDynamics()), ticks)
+
+    def run_episode(self, params, **kwargs):
+        lost_run = self._loop_run(40, 10)
+        assert lost_run.fault is not None, "the injected fault did not stop the attempt"
+        lost = [{"attempt": 1, "phase": "movement", **lost_run.fault.as_dict()}]
+        self._notify(f"attempt 1/2 of this rollout lost in the movement ({lost_run.fault.message}); "
+                     f"running the same parameters again")
+        clean = self._loop_run(20, None)
+        result = self.task.run_episode(params, **{k: v for k, v in kwargs.items() if k != "world_seed"})
+        result.info.update(stats=clean.stats.as_dict(), fault=None, lost_attempts=lost)
+        return result
+
+    def positive_rewards(self, rewards):
+        return self.task.positive_rewards(rewards)
+
+
+def make_lossy_episodes(backend, config, notify=None):
+    return LossyEpisodes(backend, config, notify)

@@ -271,7 +271,12 @@ def test_between_calls_the_child_holds_the_arm_where_the_episode_left_it(tmp_pat
         first = runner.commands()
         time.sleep(0.3)
         later = runner.commands()
-        assert runner._beat[HB_ARMED] == 1        # the hold's loop runs, watched like any loop
+        # the hold's loop runs again after that reply, watched like any loop (it arms a
+        # moment after the reply went out: wait for it, never how long it takes)
+        deadline = time.monotonic() + 10
+        while not runner._beat[HB_ARMED] and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert runner._beat[HB_ARMED] == 1
     # 0.3 s at 500 Hz: ~150 commands went out between the two calls (without the hold: none)
     assert later["count"] - first["count"] >= 50 and later["active"]
     np.testing.assert_allclose(later["q"], first["q"], atol=1e-6)          # held still
@@ -420,8 +425,12 @@ def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
         if moved.fault is not None:     # only a stall the probe saw as the host's is acceptable
             assert moved.info["fault"]["cause"] == "host", moved.info["fault"]
             return
-        assert moved.max_error < 0.01 and "host_probe" in moved.info
+        # J1-J4 end where they were sent; the wrist's dry friction (0.1 N m, wamctl.robot.FRICTION)
+        # holds J6/J7 a few centi-radians short against SL's small wrist gains (0.039 rad for J7
+        # in lockstep too)
+        error = np.abs(moved.final_error)
+        assert error[:4].max() < 0.01 and error.max() < 0.05 and "host_probe" in moved.info
         taken = runner.call("record", 0.2)
     q = taken.recording["q"]
     assert q.shape == (100, 7) and taken.recording["times"].shape == (100,)
-    np.testing.assert_allclose(q[0], robot.START, atol=0.01)     # it started where the move ended
+    np.testing.assert_allclose(q[0], moved.final_q, atol=0.005)   # it started where the move ended (held)

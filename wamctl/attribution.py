@@ -114,17 +114,17 @@ def significant_late_ns(fault: dict[str, Any], period: float) -> int:
 
 
 # -- what the real-time session adds to a result -----------------------------------------------
-def _faults(node: Any) -> list[dict[str, Any]]:
+def faults_in(node: Any) -> list[dict[str, Any]]:
     """Every fault record (a dict with ``quantity``, ``message`` and ``wall_ns``) in ``node``."""
     found: list[dict[str, Any]] = []
     if isinstance(node, dict):
         if {"quantity", "message", "wall_ns"} <= node.keys():
             found.append(node)
         for value in node.values():
-            found += _faults(value)
+            found += faults_in(value)
     elif isinstance(node, (list, tuple)):
         for value in node:
-            found += _faults(value)
+            found += faults_in(value)
     return found
 
 
@@ -167,5 +167,37 @@ def annotate(result: Any, report: ProbeReport, faults_against: ProbeReport | Non
     if not isinstance(info, dict):
         return
     info["host_probe"] = report.as_dict()
-    attribute_faults(_faults({k: v for k, v in info.items() if k != "host_probe"}),
+    attribute_faults(faults_in({k: v for k, v in info.items() if k != "host_probe"}),
                      report if faults_against is None else faults_against)
+
+
+#: What each cause means, for the operator.
+CAUSES = {"host": "the host probe was held up at that moment too ({late} µs late): a stall of the host, "
+                  "not of wamctl",
+          "ours": "the host probe ran on time throughout: not the host's stall",
+          "unknown": "no probe covered that moment"}
+
+
+def explain(fault: dict[str, Any]) -> str:
+    """``"cause: host (the host probe was held up ...)"`` for an attributed fault record ("" if none)."""
+    cause = fault.get("cause")
+    if cause not in CAUSES:
+        return ""
+    return f"cause: {cause} ({CAUSES[cause].format(late=fault.get('probe_late_us'))})"
+
+
+def fault_lines(info: dict[str, Any]) -> list[str]:
+    """One sentence per attributed fault of an episode's ``info``: its message and cause
+    (the faults of the hold between episodes, told when they happen, are left out)."""
+    lines = []
+    for key, value in info.items():
+        if key in ("host_probe", "standby_faults"):
+            continue
+        for fault in faults_in(value):
+            why = explain(fault)
+            if not why:
+                continue
+            where = f"attempt {fault['attempt']} " if "attempt" in fault else ""
+            phase = f"in the {fault['phase']} " if "phase" in fault else ""
+            lines.append(f"{where}{phase}stopped: {fault['message']}; {why}")
+    return lines

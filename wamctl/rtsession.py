@@ -93,7 +93,7 @@ from typing import Any
 import numpy as np
 
 from . import rt
-from .attribution import annotate, attribute_faults
+from .attribution import annotate, attribute_faults, fault_lines
 from .backend import FailSafe, open_failsafe
 from .errors import BackendError, SafetyFault, WamError
 from .loop import HB_ARMED, HB_TICK_NS
@@ -341,6 +341,10 @@ class RealtimeRunner:
         Shows the child's operator messages (default: a warning through :mod:`logging`).
     context : {"spawn", "forkserver", "fork"}
         Start method; spawn gives the child a small, clean heap (default).
+    explain : bool
+        After each windowed call, tell ``notify`` every fault of its result with
+        its cause (:func:`wamctl.attribution.fault_lines`): the runner's own
+        messages were sent before the fault could be attributed.
 
     Attributes
     ----------
@@ -356,8 +360,9 @@ class RealtimeRunner:
     """
 
     def __init__(self, spec: SessionSpec, *, notify: Callable[[str], None] | None = None,
-                 context: str = "spawn") -> None:
+                 context: str = "spawn", explain: bool = False) -> None:
         self.spec = spec
+        self.explain = explain
         self.notify = notify if notify is not None else (lambda text: log.warning("%s", text))
         self._ctx: Any = mp.get_context(context)
         self._beat_buffer = self._ctx.RawArray("q", HEARTBEAT_SLOTS)
@@ -524,6 +529,9 @@ class RealtimeRunner:
             self._probe_since = end
             self._probe.forget(end - round(2 * self.spec.period * 1e9))
         info = getattr(result, "info", None)
+        if report is not None and self.explain and isinstance(info, dict):
+            for line in fault_lines(info):
+                self.notify(line)
         if standby and isinstance(info, dict):
             info["standby_faults"] = standby
         return result
@@ -712,7 +720,8 @@ def episode_runner(config: dict[str, Any], notify: Callable[[str], None] | None 
     then called with the opened backend, e.g. to open the simulator's viewer);
     any wall-clock backend runs in a :class:`RealtimeRunner` child (CAN start-up
     once), with ``session`` as further :class:`SessionSpec` fields (``priority``,
-    ``probe``). ``realtime`` forces the choice (True: a child even for lockstep).
+    ``probe``); the child's faults are told to ``notify`` with their cause as each
+    episode returns. ``realtime`` forces the choice (True: a child even for lockstep).
     """
     spec = config.get("backend")
     if spec is None:
@@ -722,7 +731,8 @@ def episode_runner(config: dict[str, Any], notify: Callable[[str], None] | None 
     name = options.pop("name")
     child = realtime if realtime is not None else not in_lockstep(name, options)
     if child:
-        with RealtimeRunner(SessionSpec(name, options, factory, dict(config), **session), notify=notify) as runner:
+        with RealtimeRunner(SessionSpec(name, options, factory, dict(config), **session), notify=notify,
+                            explain=True) as runner:
             yield runner
         return
     from .backend import create_backend

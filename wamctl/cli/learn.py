@@ -25,6 +25,7 @@ and nothing completed is lost or changed.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime as _dt
 import json
 import sys
@@ -211,8 +212,16 @@ def _field(config: dict[str, Any], source: str, name: str) -> Any:
 
 
 def build(config: dict[str, Any], source: str = "config.json", view: bool = False,
-          notify: Any = None) -> tuple[Any, Any, Any]:
-    """Backend (or None), episode runner and learner described by a run's ``config.json``.
+          notify: Any = None) -> tuple[contextlib.ExitStack[Any], Any, Any]:
+    """The episode runner and learner described by a run's ``config.json``, and what closes the runner.
+
+    The runner comes from :func:`wamctl.rtsession.episode_runner`: the lockstep
+    simulation (and a task without a robot) runs in this process, exactly as
+    fast as without a session; a wall-clock backend (``--backend can``, the
+    simulation with ``--realtime``) runs backend, controllers and loop in a
+    real-time child process (start-up and zeroing once), and this process
+    keeps the learner, the run store, the progress bar and the plots. Close
+    the returned stack when the run ends (it closes the backend, or the child).
 
     Raises
     ------
@@ -220,9 +229,9 @@ def build(config: dict[str, Any], source: str = "config.json", view: bool = Fals
         A field is missing or malformed (named in the message).
     """
     from wamctl.learners import make_learner
-    from wamctl.tasks import load_task, make_runner
+    from wamctl.tasks import load_task
 
-    from ..backend import create_backend
+    from ..rtsession import episode_runner, in_lockstep
 
     if _field(config, source, "format") != RUN_FORMAT:
         raise RunDirectoryError(f"{source}: field 'format' is {config.get('format')!r}, expected {RUN_FORMAT!r} "
@@ -239,19 +248,20 @@ def build(config: dict[str, Any], source: str = "config.json", view: bool = Fals
         raise RunDirectoryError(f"{source}: malformed ({type(err).__name__}: {err})") from None
     if view and (backend_spec is None or backend_spec.get("name") != "sim"):
         raise ConfigError("the viewer shows the simulation only", field="--view", value=True)
-    if backend_spec is None:
-        return None, make_runner(None, config, notify), learner
-    backend = create_backend(backend_spec.pop("name"), **backend_spec)
-    backend.open()
+    if view and backend_spec is not None and not in_lockstep("sim", backend_spec):
+        raise ConfigError("the viewer watches the lockstep simulation; the paced one (--realtime) runs in "
+                          "a real-time process of its own", field="--view", value=True)
+
+    def open_viewer(backend: Any) -> None:
+        backend.open_viewer()    # the sim backend (checked above) has a viewer
+
+    stack = contextlib.ExitStack()
     try:
-        if view:
-            sim: Any = backend   # the sim backend (checked above) has a viewer
-            sim.open_viewer()
-        runner = make_runner(backend, config, notify)
+        runner = stack.enter_context(episode_runner(config, notify, on_backend=open_viewer if view else None))
     except BaseException:
-        backend.close()
+        stack.close()
         raise
-    return backend, runner, learner
+    return stack, runner, learner
 
 
 def _resume_config(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
@@ -306,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
         (progress_ref[0].notify if progress_ref else messages.append)(message)
 
     # everything is checked and the robot is up before the run directory appears
-    backend, runner, learner = build(config, source, view=args.view, notify=notify)
+    session, runner, learner = build(config, source, view=args.view, notify=notify)
     try:
         try:
             plan = EvaluationPlan.from_dict(dict(_field(config, source, "evaluation")))
@@ -341,8 +351,7 @@ def run(args: argparse.Namespace) -> int:
                   f"--resume {store.path}", file=sys.stderr)
             return 130
     finally:
-        if backend is not None:
-            backend.close()
+        session.close()
     label = {"ballcup": "Ball-in-a-Cup"}.get(config["task"], config["task"])
     plot = plot_run(summary, store.file(PLOT_FILE), title=f"{label}, {config['method']}, seed {config.get('seed')}")
     progress.final(summary)

@@ -16,6 +16,16 @@ ball path, to the float32 precision of the log); the JSON says
 two part. A rollout recorded on the real arm (``--backend can``) cannot be
 replayed: the simulation is not that world.
 
+On the wall clock (``--backend can``: the arm; or the simulation with
+``--realtime``) the policy is *played*, not replayed: the same parameters and
+per-step exploration run once through the real-time session
+(:func:`wamctl.rtsession.episode_runner`: backend and loop in a real-time child
+process, the host probe beside it, a fault told with its cause), and the JSON
+says ``"bit_exact": null`` (a wall-clock world is never the record's). On the
+arm the rollout moves to its start pose first; the ball comes from the tracker
+(``--ball-udp``), and a simulated lab's noise is left out (the real world is
+noisy by itself). ``--view`` and ``--video`` show the lockstep simulation only.
+
 ``--view`` opens MuJoCo's viewer (needs a display) on the run's camera and
 plays the simulation at wall-clock speed: the simulation still runs in
 lockstep (a paced viewer that let the wall clock decide the periods would show
@@ -34,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import os
 import sys
 import time
@@ -44,6 +55,8 @@ import numpy as np
 
 from ..errors import ConfigError, MissingExtraError, RunDirectoryError, WamError
 from .common import add_backend_arguments, non_negative_float, positive_int
+
+log = logging.getLogger(__name__)
 
 #: Frames per second of a video.
 VIDEO_FPS = 30
@@ -257,24 +270,63 @@ def compare_with_record(result: Any, record: Any) -> str | None:
 
 
 # -- the command ------------------------------------------------------------------------------
+def _wall_clock(args: argparse.Namespace) -> bool:
+    from ..rtsession import in_lockstep
+
+    return not in_lockstep(args.backend, {"realtime": bool(getattr(args, "realtime", False))})
+
+
+def _play_on_the_wall_clock(plan: dict[str, Any], args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    """Run the plan once on the wall-clock backend, through the real-time session."""
+    from wamctl.tasks.ballcup.task import BallCupTask
+
+    from ..rtsession import episode_runner
+    from .common import backend_options
+
+    options = dict(plan["task_options"])
+    if args.hold is not None:
+        options["episode"] = dict(options.get("episode") or {}, hold=args.hold)
+    simulated = args.backend == "sim"
+    if not simulated:
+        options["world_noise"] = None     # the arm's world is noisy by itself
+    task = BallCupTask(**options)
+    backend = dict(backend_options(args))
+    if simulated:
+        backend.update(task.backend_options(), realtime=True)
+        if args.period != 0.002:
+            backend["period"] = args.period
+    config = {"task": "ballcup", "task_options": task.options(), "backend": {"name": args.backend, **backend}}
+    params = task.initial_params() if plan["params"] is None else np.asarray(plan["params"], dtype=float)
+    with episode_runner(config, lambda text: log.warning("%s", text)) as runner:
+        result = runner.run_episode(params, noise=plan.get("noise"), eps_t=plan.get("eps_t"),
+                                    world_seed=plan.get("world_seed") if simulated else None)
+    return result, {"backend": args.backend, "clock": "wall", "host_probe": result.info.get("host_probe")}
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.backend != "sim":
-        raise ConfigError("play replays rollouts in the simulation; on the arm use wamctl learn or move",
-                          field="--backend", value=args.backend)
+    wall_clock = _wall_clock(args)
+    if wall_clock and (args.view or args.video is not None):
+        option = "--view" if args.view else "--video"
+        raise ConfigError("shows the lockstep simulation; on the wall clock the episode runs in a real-time "
+                          "process of its own (drop --realtime, or on the arm use a camera)", field=option,
+                          value=args.backend if args.backend != "sim" else "--realtime")
     if args.video is not None:
         _check_video_target(args.video)
     plan = resolve(args.source, args.policy)
     record = plan.get("record")
-    if record is not None and plan.get("recorded_on") not in (None, "sim"):
+    if not wall_clock and record is not None and plan.get("recorded_on") not in (None, "sim"):
         raise ConfigError(f"{plan['label']} ran on the real arm (--backend {plan['recorded_on']}); the "
-                          f"simulation cannot replay that world (play --policy final runs its mean in simulation)",
-                          source=str(args.source))
-    result, facts = _play(plan, args)
+                          f"simulation cannot replay that world (play --policy final runs its mean in simulation; "
+                          f"--backend {plan['recorded_on']} plays it on the arm)", source=str(args.source))
+    result, facts = _play_on_the_wall_clock(plan, args) if wall_clock else _play(plan, args)
     out: dict[str, Any] = {"source": str(args.source), "policy": plan["label"], "return": result.ret,
                            "success": result.success, "failed": result.failed,
                            "miss_m": result.info.get("miss_m"), "world_seed": plan.get("world_seed")}
     if record is not None:
-        if args.hold is not None:
+        if wall_clock:
+            out["bit_exact"] = None
+            out["note"] = "played on the wall clock: the same parameters, not a replay of the record"
+        elif args.hold is not None:
             out["bit_exact"] = None
             out["note"] = "--hold differs from the record's episode: not a replay"
         else:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import logging
 import math
 import sys
 from collections.abc import Callable
@@ -35,6 +36,8 @@ from ..backend import Backend, JointState, create_backend
 from ..errors import ConfigError
 from ..store import Demonstration
 from .common import add_backend_arguments, backend_options, positive_float, positive_int
+
+log = logging.getLogger(__name__)
 
 #: Teach-in length on the real arm when --seconds is not given [s].
 DEFAULT_SECONDS_CAN = 10.0
@@ -86,6 +89,15 @@ def record(backend: Backend, seconds: float, *, on_tick: Callable[[int, JointSta
     wamctl.errors.SafetyFault
         The arm hit a safety limit during the teach-in (nothing is returned).
     """
+    result, recording = record_run(backend, seconds, on_tick=on_tick, loop=loop)
+    result.raise_for_fault()
+    return recording
+
+
+def record_run(backend: Backend, seconds: float, *, on_tick: Callable[[int, JointState], None] | None = None,
+               loop: Any = None) -> tuple[Any, dict[str, np.ndarray]]:
+    """As :func:`record`, returning the loop's result (statistics, fault) beside the recording
+    instead of raising (the recording is then what was logged up to the fault)."""
     from ..controllers import GravityCompensation
     from ..loop import ControlLoop, EpisodeLog
 
@@ -106,9 +118,9 @@ def record(backend: Backend, seconds: float, *, on_tick: Callable[[int, JointSta
             ball[k + 1 if lockstep else k] = position
 
     result = loop.run(GravityCompensation(loop.dynamics), n, on_tick=tick, log=log)
-    result.raise_for_fault()
-    return {"times": log.t[: log.n] - log.t[0], "q": log.q[: log.n].copy(),
-            "dq": log.dq[: log.n].copy(), "ball": ball[: log.n].copy()}
+    start = log.t[0] if log.n else 0.0
+    return result, {"times": log.t[: log.n] - start, "q": log.q[: log.n].copy(),
+                    "dq": log.dq[: log.n].copy(), "ball": ball[: log.n].copy()}
 
 
 def fit(recording: dict[str, np.ndarray], period: float, n_basis: int = DEFAULT_N_BASIS,
@@ -165,8 +177,7 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError("the simulated teach-in runs in lockstep (the virtual hand is scripted)",
                               field="--realtime", value=True)
         script = _load_script(args.script) if args.script else None
-        print("teach: simulated teach-in (virtual hand on the cup, arm in gravity compensation)",
-              file=sys.stderr)
+        log.info("teach: simulated teach-in (virtual hand on the cup, arm in gravity compensation)")
         demo = teach_in_simulation(script, period=args.period, seconds=args.seconds, n_basis=args.n_basis)
     else:
         if args.script:
@@ -181,28 +192,57 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _teach_on_robot(args: argparse.Namespace) -> Demonstration:
-    from ..loop import ControlLoop
-    from ..moves import move_to
+    """The teach-in on the arm: backend and loop in the real-time child of a session
+    (:mod:`wamctl.teachsession`), the messages and the countdown here."""
+    from ..errors import SafetyFault
+    from ..rtsession import RealtimeRunner, SessionSpec
 
     seconds = args.seconds or DEFAULT_SECONDS_CAN
-    backend = create_backend(args.backend, **backend_options(args))
-    with backend:
-        loop = ControlLoop(backend)
+    spec = SessionSpec(args.backend, backend_options(args), "wamctl.teachsession:make_teach_runner")
+    with RealtimeRunner(spec, notify=lambda text: log.warning("%s", text), explain=True) as runner:
+        grant = runner.ready.get("realtime", {})
+        if grant.get("errors"):
+            log.warning("real time: %s", "; ".join(grant["errors"]))
         if not args.no_move:
-            print("teach: moving to the start pose ...", file=sys.stderr)
-            move_to(backend, robot.START, loop=loop).loop.raise_for_fault()
-        print(f"teach: gravity compensation ON - move the arm now ({seconds:g} s)", file=sys.stderr)
-        recording = record(backend, seconds, loop=loop, on_tick=_countdown(backend.period, seconds))
-        print("teach: recording done", file=sys.stderr)
-    return fit(recording, args.period, args.n_basis, {"backend": args.backend, "source": "kinesthetic"})
+            log.info("teach: moving to the start pose ...")
+            moved = runner.call("to_start")
+            if moved.fault is not None:     # its cause was told (explain=True); the stop itself:
+                raise SafetyFault(moved.fault, moved.record)
+        log.info("teach: gravity compensation ON - move the arm now (%g s)", seconds)
+        with _Countdown(seconds):
+            taken = runner.call("record", seconds)
+        if taken.fault is not None:     # its cause was told (explain=True); the stop itself:
+            raise SafetyFault(taken.fault, taken.record)
+        log.info("teach: recording done")
+    meta = {"backend": args.backend, "source": "kinesthetic", "host_probe": taken.info.get("host_probe"),
+            "stats": taken.info.get("stats")}
+    return fit(taken.recording, args.period, args.n_basis, meta)
 
 
-def _countdown(period: float, seconds: float) -> Callable[[int, JointState], None]:
-    every = max(1, int(round(1.0 / period)))
-    total = int(math.ceil(seconds))
+class _Countdown:
+    """Seconds left of the recording on stderr, once a second, from a thread of this
+    process (the loop runs in the real-time child: nothing here can delay a tick)."""
 
-    def tick(k: int, _: JointState) -> None:
-        if k % every == 0:
-            print(f"\rteach: {total - k // every:3d} s left", end="", file=sys.stderr, flush=True)
+    def __init__(self, seconds: float) -> None:
+        import threading
 
-    return tick
+        self.seconds = seconds
+        self._done = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="teach-countdown", daemon=True)
+
+    def _run(self) -> None:
+        left = int(math.ceil(self.seconds))
+        while left > 0:
+            print(f"\rteach: {left:3d} s left", end="", file=sys.stderr, flush=True)
+            if self._done.wait(1.0):
+                break
+            left -= 1
+        print(file=sys.stderr, flush=True)
+
+    def __enter__(self) -> _Countdown:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._done.set()
+        self._thread.join(2.0)
