@@ -417,7 +417,6 @@ def test_episode_runner_runs_lockstep_in_process_and_the_wall_clock_in_a_child(t
 def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
     """What `wamctl teach --backend can` runs in its loop process, here on the real-time sim:
     the move to the start pose, the arm held while the parent speaks, then the recording."""
-    from wamctl import robot
 
     spec = SessionSpec("sim", SIM, "wamctl.teachsession:make_teach_runner", priority=20)
     with RealtimeRunner(spec) as runner:
