@@ -8,20 +8,28 @@ damping of braking (idle) motors, predict the joint angles a fraction of a
 period ahead, and report the ball. :class:`BallAssistant` is the lab
 assistant who empties the cup and steadies the ball between rollouts. An
 external wrench (a person's hand on the arm) can be applied to any body with
-:meth:`MujocoArm.apply_wrench`; it is held until changed.
+:meth:`MujocoArm.apply_wrench`; it is held until changed. :class:`Teacher` is the
+person who teaches the arm by hand (``wamctl emulate --hand``): the same
+scripted hand as the simulated teach-in (``wamctl.tasks.ballcup.teach.VirtualHand``),
+acting inside the emulated arm at every period of simulated time, so that
+``wamctl teach --backend can`` records a demonstration over the bus.
 
 This module knows nothing of CAN: the pucks say how hard each joint is braked.
 """
 from __future__ import annotations
 
+import logging
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from wamctl.robot import HOME, N_JOINTS
+from wamctl.robot import HOME, N_JOINTS, START
 
 from .backend import MujocoBackend
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -67,6 +75,149 @@ class BallAssistant:
     arm_moving_speed: float = 0.1
     damping_rate: float = 10.0
     grip_time: float = 0.3
+
+
+@dataclass(frozen=True)
+class TeachingPerson:
+    """When the person at the emulated arm teaches it, and how long they hold on.
+
+    A person teaching a WAM waits until the arm stands at the start pose, takes
+    hold of it (here: of the cup), and, once the program has switched to
+    gravity compensation and said so, moves it. The emulator cannot hear the
+    program, so the person goes by what they see and feel:
+
+    * the arm counts as **standing at the pose** when every joint is within
+      :attr:`tolerance` [rad] of :attr:`pose` and none has strayed more than
+      :attr:`still_angle` [rad] for :attr:`wait` [s] while the pucks are active
+      (``wamctl teach`` moves there and holds it there while it settles, 0.5 s,
+      ``wamctl.moves.SETTLE_TIME``);
+    * then the person **grips** at once: the hand holds the cup where it is
+      (the script's start, at rest) for :attr:`grip` [s]. The grip must come
+      before the program switches to gravity compensation: the controller's
+      model is the arm's alone, so a gravity-compensated arm with a cup, a
+      string and a ball on it sinks unless someone holds it, as a real one
+      does; ``wait`` (0.2 s) < the settling time. ``grip`` (1 s) is longer than
+      what is left of the settling plus the switch to the recording, so the
+      recording is running when the demonstration starts;
+    * then the **demonstration**: the hand's script from its beginning (rest,
+      strokes, rest), and the hand keeps holding at its end;
+    * the person **lets go** when the pucks brake the arm (the program ended and
+      idled them, or a fault did), or :attr:`max_hold` [s] after the script
+      ended; then waits for the arm to stand at the pose again (another teach-in).
+    """
+
+    pose: tuple[float, ...] = tuple(float(v) for v in START)
+    tolerance: float = 0.05
+    still_angle: float = 0.01
+    wait: float = 0.2
+    grip: float = 1.0
+    max_hold: float = 60.0
+
+
+class Teacher:
+    """The person of :class:`TeachingPerson`, with a hand, at a simulated arm.
+
+    Parameters
+    ----------
+    simulator : MujocoBackend
+        The arm's simulation (the hand reads the cup from it and pushes it).
+    hand : callable
+        ``hand(view)`` -> the hand, given the simulator as a hand sees it (``model``,
+        ``data``, ``period``, ``apply_wrench``, ``clear_wrenches``, as on
+        :class:`MujocoBackend`): ``reset()`` takes its reference from the
+        cup as it is, ``hand(tick, state)`` sets the wrench for the period that
+        starts at ``tick + 1`` periods after the reset, and ``script.duration`` [s]
+        is the demonstration's length (``wamctl.tasks.ballcup.teach.VirtualHand``).
+    person : TeachingPerson, optional
+    """
+
+    def __init__(self, simulator: MujocoBackend, hand: Callable[[Any], Any],
+                 person: TeachingPerson | None = None) -> None:
+        self.simulator = simulator
+        self.view = _KinematicView(simulator)
+        self.hand = hand(self.view)
+        self.person = person or TeachingPerson()
+        self.period = float(simulator.period)
+        self.duration = float(self.hand.script.duration)
+        self.phase = "waiting"          # waiting -> gripping -> teaching -> (holding) -> waiting
+        self.demonstrations = 0
+        self._anchor: np.ndarray | None = None
+        self._still = 0.0
+        self._tick = 0
+
+    def beat(self, q: np.ndarray, braked: bool) -> None:
+        """One period of simulated time has passed: look at the arm, act for the next one."""
+        person = self.person
+        self.view.stale = True
+        if self.phase == "waiting":
+            near = np.max(np.abs(q - np.asarray(person.pose))) <= person.tolerance
+            if braked or not near or self._anchor is None or np.max(np.abs(q - self._anchor)) > person.still_angle:
+                self._anchor, self._still = q.copy(), 0.0
+                return
+            self._still += self.period
+            if self._still >= person.wait:
+                self.hand.reset()          # the reference: the cup where it stands, at rest
+                self.phase, self._tick = "gripping", 0
+                log.info("person: the arm stands at the start pose; I take hold of the cup")
+            return
+        if braked:
+            self._let_go("the pucks brake the arm")
+            return
+        if self.phase == "gripping":
+            self.hand(-1, None)            # the script at t = 0: hold the cup where it was gripped
+            self._tick += 1
+            if self._tick * self.period >= person.grip:
+                self.hand.reset()
+                self.phase, self._tick = "teaching", 0
+                log.info("person: moving the arm (the demonstration, %.2f s)", self.duration)
+            return
+        self.hand(self._tick, None)
+        self._tick += 1
+        if self.phase == "teaching" and self._tick * self.period >= self.duration:
+            self.phase = "holding"
+            self.demonstrations += 1
+            log.info("person: demonstration done; holding the cup until the arm is braked")
+        elif self.phase == "holding" and self._tick * self.period >= self.duration + person.max_hold:
+            self._let_go(f"held {person.max_hold:g} s after the demonstration")
+
+    def _let_go(self, why: str) -> None:
+        self.simulator.clear_wrenches()
+        log.info("person: letting go of the cup (%s)", why)
+        self.phase, self._anchor, self._still = "waiting", None, 0.0
+
+
+class _KinematicView:
+    """The simulator as a hand sees it: positions, orientations and velocities of every
+    body brought up to date once per look (``mj_kinematics``, ``mj_comPos``,
+    ``mj_comVel``: what ``mj_objectVelocity`` and the wrench's lever arm read), not
+    the whole ``mj_forward`` of :attr:`MujocoBackend.data` (constraints, contacts),
+    which in the emulator's thread would cost the pucks' reply time every period."""
+
+    def __init__(self, simulator: MujocoBackend) -> None:
+        self._sim = simulator
+        self.model = simulator.model
+        self._data = simulator._data
+        self.period = simulator.period
+        self.stale = True
+
+    @property
+    def data(self) -> Any:
+        if self.stale:
+            import mujoco
+
+            mujoco.mj_kinematics(self.model, self._data)
+            mujoco.mj_comPos(self.model, self._data)
+            mujoco.mj_comVel(self.model, self._data)
+            self.stale = False
+        return self._data
+
+    def apply_wrench(self, body: str, force: np.ndarray, torque: np.ndarray | None = None,
+                     point: np.ndarray | None = None) -> None:
+        self.data   # noqa: B018 - the lever arm reads the body's centre of mass now
+        self._sim.apply_wrench(body, force, torque, point)
+
+    def clear_wrenches(self) -> None:
+        self._sim.clear_wrenches()
 
 
 class MujocoArm:
@@ -118,6 +269,8 @@ class MujocoArm:
                                       for i in range(bounds[j], bounds[j + 1])], dtype=int)
         self._ball_hang = 0.0   # string straight: anchor to ball [m] (whatever the pose)
         self.balls_taken_out = 0
+        self.teacher: Teacher | None = None
+        self._beat_due = self.period     # simulated time of the teacher's next look
         if self._string_bodies.size and self._sim.ball_position() is not None:
             anchor = self._data.xpos[self._string_bodies[0]]
             self._ball_hang = float(np.linalg.norm(anchor - self._sim.ball_position()))
@@ -145,12 +298,20 @@ class MujocoArm:
     def joint_positions(self) -> np.ndarray:
         return self._sim.read().q
 
+    def add_teacher(self, hand: Callable[[Any], Any], person: TeachingPerson | None = None) -> Teacher:
+        """A person who teaches this arm by hand (:class:`Teacher`), acting once per period."""
+        self.teacher = Teacher(self._sim, hand, person)
+        self._beat_due = self._sim.read().t + self.period
+        return self.teacher
+
     def step(self, tau: np.ndarray, damping: np.ndarray) -> None:
         """One period under joint torques ``tau`` [N m] and the braking motors' extra joint
         damping ``damping`` [N m s/rad] (implicit in MuJoCo's integrator: stable however stiff)."""
         self._prepare(damping, self.period)
         self._sim.write(tau)
         self._check()
+        if self.teacher is not None:
+            self.teacher.beat(self._sim.read().q, bool(np.any(damping > 0)))
 
     def positions_ahead(self, seconds: float) -> np.ndarray:
         h = float(seconds)
@@ -172,6 +333,26 @@ class MujocoArm:
         """As :meth:`step`, for any duration ``seconds`` >= 0 (in steps no longer than the
         scene's ``physics_dt``)."""
         if not seconds > 0.0:
+            return
+        if self.teacher is None:
+            self._advance(tau, damping, seconds)
+            return
+        # the teacher acts once per period of simulated time: split the duration there
+        braked = bool(np.any(damping > 0))
+        now = self._sim.read().t
+        if not now - 1e-12 <= self._beat_due <= now + self.period + 1e-12:   # the simulation was reset
+            self._beat_due = now + self.period
+        end = now + seconds
+        while end - now > 1e-12:
+            until = min(end, self._beat_due)
+            self._advance(tau, damping, until - now)
+            now = until
+            if now >= self._beat_due - 1e-12:
+                self.teacher.beat(self._sim.read().q, braked)
+                self._beat_due += self.period
+
+    def _advance(self, tau: np.ndarray, damping: np.ndarray, seconds: float) -> None:
+        if not seconds > 1e-12:
             return
         self._prepare(damping, seconds)
         self._sim.advance(seconds, tau)

@@ -68,9 +68,17 @@ PENDANT_KEYS = {"e": "estop", "i": "idle", "a": "activate", "s": "status", "q": 
 BUTTONS = ("estop", "idle", "activate")
 #: The emulator's logger (its events, one line each on stderr).
 EMULATOR_LOGGER = "wamctl.drivers.can.emulator"
+#: The emulated arm's logger (the teaching person's steps).
+ARM_LOGGER = "wamctl.drivers.sim.arm"
 #: ``--fault`` kinds and how many arguments each takes.
 FAULT_ARITY = {"silent": 1, "answer": 1, "late": 2, "duplicate": 1, "spoof": 2, "garbage": 1,
                "error_frame": 0, "bus_off": 0, "estop": 0, "idle": 0, "activate": 0}
+
+#: ``--hand`` names -> ``module:callable`` building a person's hand on a simulated arm
+#: (``wamctl.drivers.sim.arm.Teacher``), and the scene it needs.
+HANDS: dict[str, tuple[str, str]] = {
+    "ballcup": ("wamctl.tasks.ballcup.teach:VirtualHand", "ballcup"),
+}
 
 #: Scene names -> ``module:callable`` returning a scene for the MuJoCo arm
 #: (None, an MJCF path, an MjSpec or an MjModel). ``stand`` is the default.
@@ -214,6 +222,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="how long the arm must be still before the assistant touches the ball "
                             "(default 1.5; keep it longer than `wamctl learn --hold`, or he "
                             "touches the ball while a rollout is still scored)")
+    group.add_argument("--hand", choices=sorted(HANDS), default=None,
+                       help="a person who teaches the arm (for `wamctl teach --backend can`): once it "
+                            "stands at the start pose they take hold of the cup and, 1 s later, move it "
+                            "as the simulated teach-in's virtual hand does; they let go when the pucks "
+                            "brake the arm (wamctl.drivers.sim.arm.TeachingPerson). Needs --scene ballcup")
     group.add_argument("--seconds", type=positive_float, default=None,
                        help="stop after this many seconds (default: until q / Ctrl-C)")
     parser.set_defaults(func=run)
@@ -230,7 +243,7 @@ class _StderrLog:
         self.handler = logging.StreamHandler(sys.stderr)
         self.handler.setFormatter(logging.Formatter("wamctl emulate: %(message)s"))
         self.saved = []
-        for name in (__name__, EMULATOR_LOGGER):
+        for name in (__name__, EMULATOR_LOGGER, ARM_LOGGER):
             logger = logging.getLogger(name)
             self.saved.append((logger, logger.level, logger.propagate))
             logger.addHandler(self.handler)
@@ -274,6 +287,15 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
         bus.shutdown()
         raise ConfigError(f"cannot simulate this scene: {err}", source="--scene",
                           value=args.scene) from err
+    if args.hand is not None:
+        recipe, needs = HANDS[args.hand]
+        if args.scene != needs:
+            physics.close()
+            bus.shutdown()
+            raise ConfigError(f"the {args.hand} hand holds the cup of --scene {needs}", field="--hand",
+                              value=args.hand)
+        module, _, attr = recipe.partition(":")
+        physics.add_teacher(getattr(importlib.import_module(module), attr))
     config: dict[str, Any] = dict(zeroed=args.zeroed, awake=args.awake, joint_encoders=args.joint_encoders)
     for option, name in (("motor_firmware", "motor_firmware"), ("safety_firmware", "safety_firmware"),
                          ("poles", "poles")):
@@ -287,6 +309,7 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
          f"{args.scene or 'stand'}, {'zeroed' if args.zeroed else 'not zeroed'}, pucks "
          f"{'ready' if args.awake else 'in reset'}"
          f"{', assistant steadies the ball' if physics.assistant is not None else ''}"
+         f"{'' if args.hand is None else f', a person teaches it ({args.hand} hand)'}"
          f"{'' if args.auto_activate is None else f', operator re-activates after {args.auto_activate:g} s'}")
     if interface == "virtual":
         _say("note: the 'virtual' interface reaches only this process; use socketcan/vcan0 "

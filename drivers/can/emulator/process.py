@@ -55,7 +55,12 @@ def _serve(conn: Any, settings: dict[str, Any]) -> None:
             module, _, attr = scene.partition(":")
             scene = getattr(importlib.import_module(module), attr)()
         q0 = robot.START if settings.get("pose", "start") == "start" else robot.HOME
-        physics = arms.MujocoArm(scene=scene, period=settings["period"], q0=q0)
+        physics = arms.MujocoArm(scene=scene, period=settings["period"], q0=q0,
+                                 assistant=arms.BallAssistant() if settings.get("assistant") else None)
+        hand = settings.get("hand")
+        if hand:   # "module:callable": the hand of a person who teaches the arm
+            module, _, attr = str(hand).partition(":")
+            physics.add_teacher(getattr(importlib.import_module(module), attr))
         wam = VirtualWam(bus, physics, pacing=settings["pacing"], auto_activate=settings.get("auto_activate"),
                          zeroed=settings.get("zeroed", True), awake=settings.get("awake", True))
         granted = _realtime(int(settings["priority"]))
@@ -147,14 +152,21 @@ class EmulatorProcess:
         The emulated operator's Shift+Activate after a fall to Shift-idle [s].
     priority : int
         SCHED_FIFO priority of the emulator's process.
+    assistant : bool
+        The lab assistant who steadies the ball (``wamctl.drivers.sim.arm.BallAssistant``).
+    hand : str, optional
+        ``"module:callable"``, the hand of a person who teaches the arm
+        (``wamctl.drivers.sim.arm.Teacher``; ``wamctl emulate --hand``).
     """
 
     def __init__(self, bus: dict[str, Any], *, period: float = 0.002, pacing: str = "clock",
                  pose: str = "start", scene: str | None = None, activate: bool = False,
-                 auto_activate: float | None = None, priority: int = DEFAULT_PRIORITY) -> None:
+                 auto_activate: float | None = None, priority: int = DEFAULT_PRIORITY,
+                 assistant: bool = False, hand: str | None = None) -> None:
         self.settings = {**{k: bus.get(k) for k in ("interface", "channel", "bitrate")}, "period": float(period),
                          "pacing": pacing, "pose": pose, "scene": scene, "activate": activate,
-                         "auto_activate": auto_activate, "priority": int(priority)}
+                         "auto_activate": auto_activate, "priority": int(priority), "assistant": assistant,
+                         "hand": hand}
         self._ctx: Any = mp.get_context("spawn")
         self._proc: Any = None
         self._conn: Any = None
