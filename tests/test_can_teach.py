@@ -182,3 +182,91 @@ def test_a_demonstration_recorded_over_the_bus_imitates_as_well_as_the_simulated
     n = min(dmp_can.n_steps, dmp_sim.n_steps) + 1
     apart = np.sqrt(np.mean((dmp_can.rollout().q[:n] - dmp_sim.rollout().q[:n]) ** 2, axis=0))
     assert apart.max() < 0.1, apart
+
+
+@pytest.mark.slow
+def test_wamctl_teach_over_the_bus_against_the_emulator_then_learn_from_it(tmp_path, capsys, sim_demo):
+    """`wamctl teach --backend can` (its loop in a real-time child) against the virtual WAM in
+    its own real-time process over a bus between processes (vcan0, else `wamctl hub`), the
+    person's hand inside the emulated arm; then `wamctl learn ballcup --demo` takes the file.
+
+    The emulator runs in torque pacing (one period simulated per torque pair) and the host
+    with the noisy-host options: on this 2-core VM the emulated arm's physics and the hand
+    cost the emulator's thread 0.4 ms a period, and clock pacing, which simulates at every
+    frame, made the replies late. Run again only when the command says the host probe saw
+    the stall that stopped it (`cause: host`)."""
+    from wamctl.cli import main
+    from wamctl.drivers.can.emulator.process import EmulatorProcess, shared_bus
+    from wamctl.store import Demonstration
+
+    out = tmp_path / "can-demo.npz"
+    with shared_bus() as bus, EmulatorProcess(bus, pacing="torque", pose="start", activate_when_asked=True,
+                                              auto_activate=0.3, scene="wamctl.tasks.ballcup.scene:build_spec",
+                                              hand="wamctl.tasks.ballcup.teach:VirtualHand"):
+        for _ in range(3):
+            code = main(["teach", "--backend", "can", "-i", bus["interface"], "-c", bus["channel"],
+                         "--reply-timeout", "0.0019", "--max-missed", "7", "--seconds", "6", "--out", str(out)])
+            captured = capsys.readouterr()
+            if code == 0 or "cause: host" not in captured.err:
+                break
+    assert code == 0, captured.err
+    demo = Demonstration.load(out)
+    assert demo.meta["backend"] == "can" and demo.meta["source"] == "kinesthetic"
+    assert set(demo.meta["host_probe"]) >= {"late_events", "p99_us", "max_us"}
+    over_can, in_sim = imitation_rms(demo.times, demo.q), imitation_rms(sim_demo.times, sim_demo.q)
+    assert np.sqrt(np.mean(over_can ** 2)) <= 1.25 * np.sqrt(np.mean(in_sim ** 2)), (over_can, in_sim)
+    assert np.all(over_can <= 2 * in_sim + 2e-3), (over_can, in_sim)
+    assert DMP.from_dict(demo.dmp).duration == pytest.approx(DMP.from_dict(sim_demo.dmp).duration, abs=0.3)
+    assert _imitation_miss(DMP.from_dict(demo.dmp)) < 0.2
+    run_dir = tmp_path / "run"
+    assert main(["learn", "ballcup", "--demo", str(out), "--rollouts", "1", "--blind", "0",
+                 "--run-dir", str(run_dir)]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["rollouts"] == 1 and result["failed"] == 0
+
+
+@pytest.mark.parametrize("asked", [True, False])
+def test_the_emulated_operator_activates_when_a_host_waits_for_it(asked):
+    from wamctl.drivers.can import CanBackend, HeldArm, VirtualWam
+    from wamctl.drivers.can import protocol as p
+    from wamctl.errors import BackendError
+
+    channel = f"asked-{uuid.uuid4().hex}"
+    wam_bus, host_bus = (can.Bus(interface="virtual", channel=channel) for _ in range(2))
+    wam = VirtualWam(wam_bus, HeldArm(START), zeroed=True, awake=True, activate_when_asked=asked).start()
+    backend = CanBackend(bus=host_bus, zeroing="home", wake_time=0.02, reply_timeout=0.05, query_timeout=0.2,
+                         probe_timeout=0.1, activate_timeout=1.0)
+    try:
+        assert wam.safety.mode is p.SafetyMode.IDLE          # nobody pressed it at power-up
+        backend.open()
+        if asked:
+            backend.activate()
+            assert wam.safety.mode is p.SafetyMode.ACTIVE
+            assert any("the host asks" in e["text"] for e in wam.events("activated"))
+        else:
+            with pytest.raises(BackendError, match="not activated"):
+                backend.activate()
+    finally:
+        backend.close()
+        wam.stop()
+        wam_bus.shutdown()
+        host_bus.shutdown()
+
+
+def test_the_person_looks_once_per_period_whatever_durations_the_clock_pacing_simulates():
+    arm, teacher = _ballcup_arm()
+    looks = []
+    teacher.beat = lambda q, braked: looks.append((arm.sim_time(), braked))
+    rng = np.random.default_rng(0)
+    try:
+        tau = ArmDynamics().gravity(START)
+        for seconds in rng.uniform(0.0001, 0.0045, size=400):   # frames at irregular bus times
+            arm.advance(tau, np.zeros(7), float(seconds))
+        times = np.array([t for t, _ in looks])
+        assert len(looks) == int(arm.sim_time() / PERIOD + 1e-9)        # one look per period simulated
+        assert np.all(np.diff(times) >= 0) and np.all(times >= np.arange(1, len(looks) + 1) * PERIOD - 1e-9)
+        assert not any(braked for _, braked in looks)
+        arm.advance(tau, np.full(7, 3.0), 0.003)
+        assert looks[-1][1]                                             # braked pucks are felt
+    finally:
+        arm.close()

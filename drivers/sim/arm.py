@@ -334,20 +334,16 @@ class MujocoArm:
         scene's ``physics_dt``)."""
         if not seconds > 0.0:
             return
-        if self.teacher is None:
-            self._advance(tau, damping, seconds)
-            return
-        # the teacher acts once per period of simulated time: split the duration there
-        braked = bool(np.any(damping > 0))
-        now = self._sim.read().t
-        if not now - 1e-12 <= self._beat_due <= now + self.period + 1e-12:   # the simulation was reset
-            self._beat_due = now + self.period
-        end = now + seconds
-        while end - now > 1e-12:
-            until = min(end, self._beat_due)
-            self._advance(tau, damping, until - now)
-            now = until
-            if now >= self._beat_due - 1e-12:
+        self._advance(tau, damping, seconds)
+        if self.teacher is not None:
+            # the teacher looks once per period of simulated time, at the first event past
+            # each period's end (no physics step is split for it: in the emulator's thread
+            # every extra step delays the pucks' replies)
+            now = self._sim.read().t
+            if not now - 0.2 <= self._beat_due <= now + self.period:   # the simulation was reset
+                self._beat_due = now
+            braked = bool(np.any(damping > 0))
+            while self._beat_due <= now + 1e-12:
                 self.teacher.beat(self._sim.read().q, braked)
                 self._beat_due += self.period
 

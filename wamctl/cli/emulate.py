@@ -222,6 +222,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="how long the arm must be still before the assistant touches the ball "
                             "(default 1.5; keep it longer than `wamctl learn --hold`, or he "
                             "touches the ball while a rollout is still scored)")
+    group.add_argument("--activate-when-asked", action="store_true",
+                       help="the emulated operator presses Shift+Activate when a host waits for it "
+                            "(instead of --activate at power-up, which leaves the arm on zero torques "
+                            "until a host holds it)")
     group.add_argument("--hand", choices=sorted(HANDS), default=None,
                        help="a person who teaches the arm (for `wamctl teach --backend can`): once it "
                             "stands at the start pose they take hold of the cup and, 1 s later, move it "
@@ -302,7 +306,8 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
         if getattr(args, option) is not None:
             config[name] = getattr(args, option)
     wam = emulator.VirtualWam(bus, physics, pacing=args.pacing, ball_udp=getattr(args, "ball_udp", None),
-                              auto_activate=args.auto_activate, **config)
+                              auto_activate=args.auto_activate, activate_when_asked=args.activate_when_asked,
+                              **config)
     session = _Session(wam, args.fault, args.seconds)
     where = getattr(bus, "channel_info", f"{interface}/{channel}")
     _say(f"virtual WAM on {where}: pucks 1-7 + safety puck 10, {args.pacing} pacing, scene "

@@ -62,6 +62,7 @@ def _serve(conn: Any, settings: dict[str, Any]) -> None:
             module, _, attr = str(hand).partition(":")
             physics.add_teacher(getattr(importlib.import_module(module), attr))
         wam = VirtualWam(bus, physics, pacing=settings["pacing"], auto_activate=settings.get("auto_activate"),
+                         activate_when_asked=bool(settings.get("activate_when_asked")),
                          zeroed=settings.get("zeroed", True), awake=settings.get("awake", True))
         granted = _realtime(int(settings["priority"]))
         gc.collect()
@@ -152,6 +153,9 @@ class EmulatorProcess:
         The emulated operator's Shift+Activate after a fall to Shift-idle [s].
     priority : int
         SCHED_FIFO priority of the emulator's process.
+    activate_when_asked : bool
+        The emulated operator presses Shift+Activate when a host waits for it
+        (:class:`~.virtual_wam.VirtualWam`).
     assistant : bool
         The lab assistant who steadies the ball (``wamctl.drivers.sim.arm.BallAssistant``).
     hand : str, optional
@@ -162,11 +166,11 @@ class EmulatorProcess:
     def __init__(self, bus: dict[str, Any], *, period: float = 0.002, pacing: str = "clock",
                  pose: str = "start", scene: str | None = None, activate: bool = False,
                  auto_activate: float | None = None, priority: int = DEFAULT_PRIORITY,
-                 assistant: bool = False, hand: str | None = None) -> None:
+                 assistant: bool = False, hand: str | None = None, activate_when_asked: bool = False) -> None:
         self.settings = {**{k: bus.get(k) for k in ("interface", "channel", "bitrate")}, "period": float(period),
                          "pacing": pacing, "pose": pose, "scene": scene, "activate": activate,
                          "auto_activate": auto_activate, "priority": int(priority), "assistant": assistant,
-                         "hand": hand}
+                         "hand": hand, "activate_when_asked": activate_when_asked}
         self._ctx: Any = mp.get_context("spawn")
         self._proc: Any = None
         self._conn: Any = None

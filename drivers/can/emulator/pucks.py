@@ -188,6 +188,8 @@ class EmulatorStatistics:
     torque_frames: int = 0
     torque_pairs: int = 0
     property_gets: int = 0
+    #: the host's reads of the safety puck's MODE (it polls it while it waits for Shift+Activate)
+    mode_reads: int = 0
     property_sets: int = 0
     ignored: int = 0
     malformed: int = 0
@@ -398,6 +400,8 @@ class PuckBoard:
         self.stats.property_gets += 1
         if node == p.SAFETY_PUCK_ID:
             value = self.safety.value(name)
+            if name == "MODE":
+                self.stats.mode_reads += 1
         else:
             puck = self.pucks[node]
             if name == "P" and puck.status is p.PuckStatus.READY:

@@ -38,7 +38,12 @@ An optional operator (``auto_activate``): when the WAM has fallen from
 Shift-activate to Shift-idle (a host's fault demotes it, or the torque limit),
 he presses Shift+Activate ``auto_activate`` seconds later, as the person at the
 pendant does between rollouts once he has looked at the arm. Never after an
-E-stop: that needs a human (and the host to reopen).
+E-stop: that needs a human (and the host to reopen). With ``activate_when_asked``
+he also presses it when a host waits for it (it has read the safety puck's MODE
+:data:`ASKED_READS` times while the WAM is in Shift-idle: the host polls it while
+it says "press Shift+Activate"), as at the start of a session: the arm then
+stays braked until a program is there to hold it, where pressing it at power-up
+(``wamctl emulate --activate``) leaves it on zero torques until the host starts.
 
 Every pendant press, activation, fall to idle, ignored request, wake-up,
 position definition and torque fault is logged (``logging``, this module's
@@ -85,6 +90,8 @@ MIN_ADVANCE = 1e-4
 #: not trusted (the interface gives none, or another clock); "now" is used [s].
 TIMESTAMP_TRUST = 1.0
 PACINGS = ("torque", "clock")
+#: Reads of the safety puck's MODE in Shift-idle that mean a host waits for Shift+Activate.
+ASKED_READS = 3
 #: Events the emulator keeps for :meth:`VirtualWam.events`.
 HISTORY = 1000
 
@@ -109,11 +116,15 @@ class VirtualWam:
     auto_activate : float, optional
         Seconds after a fall from Shift-activate to Shift-idle at which the
         emulated operator presses Shift+Activate (None: nobody does).
+    activate_when_asked : bool
+        The operator also presses Shift+Activate when a host waits for it (see
+        the module docstring).
     """
 
     def __init__(self, bus: can.BusABC, physics: ArmPhysics, *, pacing: str = "torque",
                  config: WamConfig | None = None, ball_udp: str | None = None,
-                 auto_activate: float | None = None, **settings: Any) -> None:
+                 auto_activate: float | None = None, activate_when_asked: bool = False,
+                 **settings: Any) -> None:
         if pacing not in PACINGS:
             raise ValueError(f"pacing must be 'torque' or 'clock', got {pacing!r}")
         if auto_activate is not None and not (math.isfinite(auto_activate) and auto_activate >= 0):
@@ -124,6 +135,8 @@ class VirtualWam:
         self.physics = physics
         self.pacing = pacing
         self.auto_activate = auto_activate
+        self.activate_when_asked = bool(activate_when_asked)
+        self._idle_reads: int | None = None   # mode_reads when the WAM was last seen active
         #: monotonic time the WAM fell from Shift-activate to Shift-idle (operator's cue)
         self._fell_idle_at: float | None = None
         #: while a GET P is answered before the simulation reached it: how far ahead [s]
@@ -214,6 +227,17 @@ class VirtualWam:
 
     def _operator(self) -> None:
         """The emulated operator re-activates a WAM that fell to Shift-idle (see class doc)."""
+        if self.activate_when_asked:
+            mode, reads = self.board.safety.mode, self.stats.mode_reads
+            if mode is not p.SafetyMode.IDLE:
+                self._idle_reads = None
+            elif self._idle_reads is None:
+                self._idle_reads = reads
+            elif reads - self._idle_reads >= ASKED_READS:
+                self._idle_reads = None
+                self._fell_idle_at = None
+                self.press(PendantButton.ACTIVATE, by="operator (the host asks for Shift+Activate)")
+                return
         if self._fell_idle_at is None or self.auto_activate is None:
             return
         if self.board.safety.mode is not p.SafetyMode.IDLE:
