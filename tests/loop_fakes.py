@@ -211,6 +211,17 @@ class ProbeRunner:
         loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
         return loop.run(Spin(ArmDynamics()), 10 ** 6)
 
+    def stop_in_a_loop(self):
+        """A wall-clock loop stopped by an injected backend fault, raised as the episode
+        runners raise a start that failed in every attempt."""
+        from wamctl.clock import WallClock
+        from wamctl.controllers import GravityCompensation
+        from wamctl.loop import ControlLoop
+
+        self.backend.fail_at = (self.backend.ticks + 5, "read", "puck_silent")
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        loop.run(GravityCompensation(ArmDynamics()), 50).raise_for_fault()
+
     def hold_forever(self):
         """A long wall-clock loop (the test kills the process during it)."""
         from wamctl.clock import WallClock

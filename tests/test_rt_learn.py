@@ -152,3 +152,21 @@ def test_play_shows_only_the_lockstep_simulation(capsys):
 
     assert main(["play", str(DEFAULT_DEMO), "--realtime", "--video", "x.gif"]) == 2
     assert "--video" in capsys.readouterr().err
+
+
+def test_a_stop_the_child_raises_is_told_with_its_cause(tmp_path):
+    """A call that raises (e.g. a rollout whose start failed in every attempt) returns no
+    result to annotate: the stop itself is attributed, told and noted on the error."""
+    from wamctl.errors import SafetyFault
+    from wamctl.rtsession import RealtimeRunner, SessionSpec
+
+    spec = SessionSpec("loop_fakes:FailsafeArm", {"marker": str(tmp_path / "m"), "period": 0.002, "lockstep": False},
+                       "loop_fakes:make_probe_runner", priority=20)
+    told = []
+    with RealtimeRunner(spec, notify=told.append, explain=True) as runner:
+        with pytest.raises(SafetyFault) as info:
+            runner.call("stop_in_a_loop")
+    fault = info.value.attribution
+    assert fault["quantity"] == "puck_silent" and fault["cause"] in ("host", "ours", "unknown")
+    assert any(note.startswith("cause: ") for note in info.value.__notes__)
+    assert len(told) == 1 and told[0].startswith("stopped: ") and f"cause: {fault['cause']}" in told[0]

@@ -93,7 +93,7 @@ from typing import Any
 import numpy as np
 
 from . import rt
-from .attribution import annotate, attribute_faults, fault_lines
+from .attribution import annotate, attribute_faults, explain, fault_lines
 from .backend import FailSafe, open_failsafe
 from .errors import BackendError, SafetyFault, WamError
 from .loop import HB_ARMED, HB_TICK_NS
@@ -509,6 +509,7 @@ class RealtimeRunner:
         if windowed:
             self._probe.open(start)
         report = None
+        stopped: SafetyFault | None = None
         try:
             self._beat[HB_REQUEST] = 1
             try:
@@ -516,12 +517,18 @@ class RealtimeRunner:
             except (OSError, ValueError):
                 self._on_death("is gone (the pipe to it is closed)")
                 self._raise_if_dead()
-            result = self._wait("result", None)
+            try:
+                result = self._wait("result", None)
+            except SafetyFault as err:   # a stop the runner raised: say whose it was, then raise it
+                stopped = err
         finally:
             end = time.monotonic_ns()
             if windowed:
                 report = self._probe.window(end)
                 self.last_probe = report
+        if stopped is not None:
+            self._explain_stop(stopped, end)
+            raise stopped
         standby, self._pending_standby = self._pending_standby, []
         if report is not None:
             gap = self._probe.since(self._probe_since, end)
@@ -535,6 +542,22 @@ class RealtimeRunner:
         if standby and isinstance(info, dict):
             info["standby_faults"] = standby
         return result
+
+    def _explain_stop(self, err: SafetyFault, end: int) -> None:
+        """Attribute the fault of a :class:`SafetyFault` the child raised (a call that
+        returned no result) and, with ``explain``, tell its cause; it is kept on the error
+        as ``err.attribution`` (the fault record's dict with ``cause``) and in a note."""
+        if self._probe is None:
+            return
+        fault = err.fault.as_dict()
+        attribute_faults([fault], self._probe.since(self._probe_since, end))
+        self._probe_since = end
+        err.attribution = fault   # type: ignore[attr-defined]
+        why = explain(fault)
+        if why:
+            err.add_note(why)
+            if self.explain:
+                self.notify(f"stopped: {fault['message']}; {why}")
 
     def _on_standby(self, fault: dict[str, Any]) -> None:
         """A fault of the hold between calls: attribute it, keep it, tell the operator."""
