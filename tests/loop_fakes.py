@@ -219,7 +219,8 @@ class ProbeRunner:
         from wamctl.loop import ControlLoop
 
         self.backend.fail_at = (self.backend.ticks + 5, "read", "puck_silent")
-        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        # no stall policy: only the injected fault stops it, however this host schedules it
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period), stall=None)
         loop.run(GravityCompensation(ArmDynamics()), 50).raise_for_fault()
 
     def hold_forever(self):
@@ -258,7 +259,8 @@ class LossyEpisodes:
         from wamctl.loop import ControlLoop
 
         self.backend.fail_at = None if fail_after is None else (self.backend.ticks + fail_after, "read", "puck_silent")
-        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        # no stall policy: only the injected fault stops an attempt, however this host schedules it
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period), stall=None)
         return loop.run(GravityCompensation(ArmDynamics()), ticks)
 
     def run_episode(self, params, **kwargs):
