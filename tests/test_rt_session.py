@@ -298,8 +298,14 @@ def test_a_fault_of_the_hold_between_calls_stops_the_arm_and_is_reported(tmp_pat
     with RealtimeRunner(spec, notify=seen.append) as runner:
         runner.call("run_briefly", 20)
         runner.call("fail_in", 30)              # 30 ticks into the hold that follows
-        time.sleep(0.3)
-        after = runner.commands()
+        # the fault crosses with the next call; ask until it has (each call ends a hold and the
+        # next one goes on counting ticks), never how long the hold took to get there
+        deadline = time.monotonic() + 20
+        while True:
+            time.sleep(0.1)
+            after = runner.commands()
+            if runner.standby_faults or time.monotonic() > deadline:
+                break
         faults = runner.standby_faults
     assert not after["active"]                  # the loop idled the arm
     assert [f["quantity"] for f in faults] == ["puck_silent"] and faults[0]["wall_ns"] > 0
