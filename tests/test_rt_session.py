@@ -271,7 +271,12 @@ def test_between_calls_the_child_holds_the_arm_where_the_episode_left_it(tmp_pat
         first = runner.commands()
         time.sleep(0.3)
         later = runner.commands()
-        assert runner._beat[HB_ARMED] == 1        # the hold's loop runs, watched like any loop
+        # the hold's loop runs again after that reply, watched like any loop (it arms a
+        # moment after the reply went out: wait for it, never how long it takes)
+        deadline = time.monotonic() + 10
+        while not runner._beat[HB_ARMED] and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert runner._beat[HB_ARMED] == 1
     # 0.3 s at 500 Hz: ~150 commands went out between the two calls (without the hold: none)
     assert later["count"] - first["count"] >= 50 and later["active"]
     np.testing.assert_allclose(later["q"], first["q"], atol=1e-6)          # held still
@@ -293,8 +298,14 @@ def test_a_fault_of_the_hold_between_calls_stops_the_arm_and_is_reported(tmp_pat
     with RealtimeRunner(spec, notify=seen.append) as runner:
         runner.call("run_briefly", 20)
         runner.call("fail_in", 30)              # 30 ticks into the hold that follows
-        time.sleep(0.3)
-        after = runner.commands()
+        # the fault crosses with the next call; ask until it has (each call ends a hold and the
+        # next one goes on counting ticks), never how long the hold took to get there
+        deadline = time.monotonic() + 20
+        while True:
+            time.sleep(0.1)
+            after = runner.commands()
+            if runner.standby_faults or time.monotonic() > deadline:
+                break
         faults = runner.standby_faults
     assert not after["active"]                  # the loop idled the arm
     assert [f["quantity"] for f in faults] == ["puck_silent"] and faults[0]["wall_ns"] > 0
@@ -412,7 +423,6 @@ def test_episode_runner_runs_lockstep_in_process_and_the_wall_clock_in_a_child(t
 def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
     """What `wamctl teach --backend can` runs in its loop process, here on the real-time sim:
     the move to the start pose, the arm held while the parent speaks, then the recording."""
-    from wamctl import robot
 
     spec = SessionSpec("sim", SIM, "wamctl.teachsession:make_teach_runner", priority=20)
     with RealtimeRunner(spec) as runner:
@@ -420,10 +430,12 @@ def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
         if moved.fault is not None:     # only a stall the probe saw as the host's is acceptable
             assert moved.info["fault"]["cause"] == "host", moved.info["fault"]
             return
-        # SL's gains against the joints' dry friction leave up to f / Kp (0.04 rad at J7)
-        assert moved.max_error < 0.01 + float(np.max(robot.FRICTION / robot.KP_SL)) and "host_probe" in moved.info
+        # J1-J4 end where they were sent; the wrist's dry friction (0.1 N m, wamctl.robot.FRICTION)
+        # holds J6/J7 a few centi-radians short against SL's small wrist gains (0.039 rad for J7
+        # in lockstep too)
+        error = np.abs(moved.final_error)
+        assert error[:4].max() < 0.01 and error.max() < 0.05 and "host_probe" in moved.info
         taken = runner.call("record", 0.2)
     q = taken.recording["q"]
     assert q.shape == (100, 7) and taken.recording["times"].shape == (100,)
-    # it started where the move ended (within SL's gains against the dry friction, f / Kp)
-    np.testing.assert_array_less(np.abs(q[0] - robot.START), 0.01 + robot.FRICTION / robot.KP_SL)
+    np.testing.assert_allclose(q[0], moved.final_q, atol=0.005)   # it started where the move ended (held)

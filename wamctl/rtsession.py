@@ -93,7 +93,7 @@ from typing import Any
 import numpy as np
 
 from . import rt
-from .attribution import annotate, attribute_faults
+from .attribution import annotate, attribute_faults, explain, fault_lines
 from .backend import FailSafe, open_failsafe
 from .errors import BackendError, SafetyFault, WamError
 from .loop import HB_ARMED, HB_TICK_NS
@@ -341,6 +341,10 @@ class RealtimeRunner:
         Shows the child's operator messages (default: a warning through :mod:`logging`).
     context : {"spawn", "forkserver", "fork"}
         Start method; spawn gives the child a small, clean heap (default).
+    explain : bool
+        After each windowed call, tell ``notify`` every fault of its result with
+        its cause (:func:`wamctl.attribution.fault_lines`): the runner's own
+        messages were sent before the fault could be attributed.
 
     Attributes
     ----------
@@ -356,8 +360,9 @@ class RealtimeRunner:
     """
 
     def __init__(self, spec: SessionSpec, *, notify: Callable[[str], None] | None = None,
-                 context: str = "spawn") -> None:
+                 context: str = "spawn", explain: bool = False) -> None:
         self.spec = spec
+        self.explain = explain
         self.notify = notify if notify is not None else (lambda text: log.warning("%s", text))
         self._ctx: Any = mp.get_context(context)
         self._beat_buffer = self._ctx.RawArray("q", HEARTBEAT_SLOTS)
@@ -504,6 +509,7 @@ class RealtimeRunner:
         if windowed:
             self._probe.open(start)
         report = None
+        stopped: SafetyFault | None = None
         try:
             self._beat[HB_REQUEST] = 1
             try:
@@ -511,12 +517,18 @@ class RealtimeRunner:
             except (OSError, ValueError):
                 self._on_death("is gone (the pipe to it is closed)")
                 self._raise_if_dead()
-            result = self._wait("result", None)
+            try:
+                result = self._wait("result", None)
+            except SafetyFault as err:   # a stop the runner raised: say whose it was, then raise it
+                stopped = err
         finally:
             end = time.monotonic_ns()
             if windowed:
                 report = self._probe.window(end)
                 self.last_probe = report
+        if stopped is not None:
+            self._explain_stop(stopped, end)
+            raise stopped
         standby, self._pending_standby = self._pending_standby, []
         if report is not None:
             gap = self._probe.since(self._probe_since, end)
@@ -524,9 +536,28 @@ class RealtimeRunner:
             self._probe_since = end
             self._probe.forget(end - round(2 * self.spec.period * 1e9))
         info = getattr(result, "info", None)
+        if report is not None and self.explain and isinstance(info, dict):
+            for line in fault_lines(info):
+                self.notify(line)
         if standby and isinstance(info, dict):
             info["standby_faults"] = standby
         return result
+
+    def _explain_stop(self, err: SafetyFault, end: int) -> None:
+        """Attribute the fault of a :class:`SafetyFault` the child raised (a call that
+        returned no result) and, with ``explain``, tell its cause; it is kept on the error
+        as ``err.attribution`` (the fault record's dict with ``cause``) and in a note."""
+        if self._probe is None:
+            return
+        fault = err.fault.as_dict()
+        attribute_faults([fault], self._probe.since(self._probe_since, end))
+        self._probe_since = end
+        err.attribution = fault   # type: ignore[attr-defined]
+        why = explain(fault)
+        if why:
+            err.add_note(why)
+            if self.explain:
+                self.notify(f"stopped: {fault['message']}; {why}")
 
     def _on_standby(self, fault: dict[str, Any]) -> None:
         """A fault of the hold between calls: attribute it, keep it, tell the operator."""
@@ -712,7 +743,8 @@ def episode_runner(config: dict[str, Any], notify: Callable[[str], None] | None 
     then called with the opened backend, e.g. to open the simulator's viewer);
     any wall-clock backend runs in a :class:`RealtimeRunner` child (CAN start-up
     once), with ``session`` as further :class:`SessionSpec` fields (``priority``,
-    ``probe``). ``realtime`` forces the choice (True: a child even for lockstep).
+    ``probe``); the child's faults are told to ``notify`` with their cause as each
+    episode returns. ``realtime`` forces the choice (True: a child even for lockstep).
     """
     spec = config.get("backend")
     if spec is None:
@@ -722,7 +754,8 @@ def episode_runner(config: dict[str, Any], notify: Callable[[str], None] | None 
     name = options.pop("name")
     child = realtime if realtime is not None else not in_lockstep(name, options)
     if child:
-        with RealtimeRunner(SessionSpec(name, options, factory, dict(config), **session), notify=notify) as runner:
+        with RealtimeRunner(SessionSpec(name, options, factory, dict(config), **session), notify=notify,
+                            explain=True) as runner:
             yield runner
         return
     from .backend import create_backend
