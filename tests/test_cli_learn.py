@@ -215,6 +215,10 @@ def test_teach_in_simulation_reproduces_the_built_in_demo(tmp_path, capsys):
     assert fresh_dmp == shipped_dmp, stale
     first, last = fresh.meta["cut"]
     assert 0 < first < last < fresh.times.size - 1  # cut at rest on both ends
+    # the imitation's error per joint is reported, and it is the DMP's against the recording:
+    # small (31 bases fit a smooth swing), not zero (a fit, not a copy)
+    rms = np.array(report["imitation_rms_rad"])
+    assert rms.shape == (7,) and np.all(rms > 1e-5) and np.all(rms < 0.1), rms
 
 
 def test_nothing_is_written_when_the_backend_cannot_start(tmp_path, monkeypatch, capsys):

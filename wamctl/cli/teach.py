@@ -140,6 +140,27 @@ def fit(recording: dict[str, np.ndarray], period: float, n_basis: int = DEFAULT_
                          dmp.to_dict(), meta)
 
 
+def imitation_rms(demo: Demonstration) -> np.ndarray:
+    """RMS per joint [rad], shape (7,), between the demonstrated movement and its DMP's reproduction.
+
+    The recording is resampled onto the DMP's grid and cut where
+    :meth:`~wamctl.dmp.DMP.imitate` cuts it (the same velocity threshold and
+    smoothing), so row k of the reproduction is compared with the demonstrated
+    joint angles k periods after the movement began.
+    """
+    from ..dmp import CUT_SMOOTHING, CUT_VELOCITY_FRACTION, DMP
+
+    dmp = DMP.from_dict(demo.dmp)
+    times, q = demo.times, demo.q
+    grid = np.arange(times[0], times[-1] + 0.5 * dmp.dt, dmp.dt)
+    grid = grid[grid <= times[-1] + 1e-12]
+    resampled = np.column_stack([np.interp(grid, times, q[:, j]) for j in range(q.shape[1])])
+    first, _ = DMP.find_movement(resampled, dmp.dt, CUT_VELOCITY_FRACTION, CUT_SMOOTHING)
+    demonstrated = resampled[first:]
+    reproduced = dmp.rollout().q[: demonstrated.shape[0]]
+    return np.asarray(np.sqrt(np.mean((reproduced - demonstrated[: reproduced.shape[0]]) ** 2, axis=0)))
+
+
 def teach_in_simulation(script: Any = None, *, period: float = 0.002, seconds: float | None = None,
                         n_basis: int = DEFAULT_N_BASIS, config: Any = None) -> Demonstration:
     """The simulated teach-in: the virtual hand moves the compliant arm in the Ball-in-a-Cup scene."""
@@ -186,8 +207,12 @@ def run(args: argparse.Namespace) -> int:
         demo = _teach_on_robot(args)
     demo.save(out)
     dmp = demo.dmp
+    rms = imitation_rms(demo)
+    log.info("teach: the DMP reproduces the demonstration to an RMS of %s mrad (J1 … J7)",
+                " ".join(f"{1e3 * value:.1f}" for value in rms))
     print(json.dumps({"out": str(out), "samples": int(demo.times.size), "duration_s": round(dmp["duration"], 4),
-                      "cut": demo.meta["cut"], "n_basis": dmp["n_basis"], "n_params": dmp["n_dims"] * dmp["n_basis"]}))
+                      "cut": demo.meta["cut"], "n_basis": dmp["n_basis"], "n_params": dmp["n_dims"] * dmp["n_basis"],
+                      "imitation_rms_rad": [round(float(value), 6) for value in rms]}))
     return 0
 
 
