@@ -82,12 +82,17 @@ class MujocoArm:
     assistant : BallAssistant, optional
         Steadies the string and ball while the arm is still (None: nobody
         does; a scene without other degrees of freedom than the arm's ignores it).
+    reality : reality profile, optional
+        A "real" arm that differs from the scene (``wamctl emulate --reality``):
+        its physical errors, motors and sensors up to the pucks
+        (:mod:`wamctl.drivers.sim.reality`, sensing ``"pucks"``).
     """
 
     def __init__(self, scene: Any = None, period: float = 0.002, q0: np.ndarray = HOME,
-                 assistant: BallAssistant | None = None) -> None:
+                 assistant: BallAssistant | None = None, reality: Any = None) -> None:
         self.period = float(period)
-        self._sim = MujocoBackend(period=self.period, realtime=False, scene=scene)
+        self._sim = MujocoBackend(period=self.period, realtime=False, scene=scene, reality=reality,
+                                  reality_sensing="pucks")
         self._sim.open()
         self._sim.reset(np.asarray(q0, dtype=float))
         self._sim.activate()

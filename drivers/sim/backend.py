@@ -90,6 +90,11 @@ class MujocoBackend(Backend):
         ``write()`` and ``ball_position()`` see passes through its sensors and
         actuators (:mod:`wamctl.drivers.sim.reality`). A mapping is a resolved
         reality as a run records it (``describe()["reality"]``).
+    reality_sensing : {"host", "pucks"}
+        Where the reality's sensors hand over: ``"host"`` (default) reads as
+        the CAN host would; ``"pucks"`` is the arm behind the virtual WAM's
+        pucks, which count and quantise themselves
+        (:class:`~wamctl.drivers.sim.reality.io.RealityIO`).
 
     Raises
     ------
@@ -101,7 +106,7 @@ class MujocoBackend(Backend):
 
     def __init__(self, period: float = 0.002, realtime: bool = False, scene: SceneLike = None,
                  physics_dt: float | None = None, seed: int | None = None,
-                 initial_noise: float = 0.0, reality: Any = None) -> None:
+                 initial_noise: float = 0.0, reality: Any = None, reality_sensing: str = "host") -> None:
         super().__init__(period)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime
@@ -135,7 +140,7 @@ class MujocoBackend(Backend):
         if self.reality is not None:
             from .reality.io import RealityIO
             self._io = RealityIO(self.reality, self._model, self._data, self._qpos_adr, self._qvel_adr,
-                                 self._ctrl_ids, self.period, self._ball_reader())
+                                 self._ctrl_ids, self.period, self._ball_reader(), sensing=reality_sensing)
             self._reality_applied = applied
 
     # -- scene checks ------------------------------------------------------------

@@ -43,6 +43,13 @@ arm moves (see ``wamctl.drivers.sim.arm.BallAssistant``).
 
 The physics is the MuJoCo arm of ``wamctl.drivers.sim.arm`` (the same model and
 scenes as ``--backend sim``); the emulator is a driver, reached by name.
+
+A different arm (``--reality lab|FILE [--reality-seed K]``): the virtual WAM
+applies a reality profile behind the bus, the same one ``--backend sim
+--reality`` simulates in-process (masses, friction, torque constants, string,
+encoder noise before the pucks count, the ball tracker); the host on the other
+side of the bus never reads it. The actuation delay applies per torque pair
+(``--pacing torque``); on the wall clock the delay is the bus's own.
 """
 from __future__ import annotations
 
@@ -62,6 +69,7 @@ from typing import Any
 
 from ..errors import ConfigError
 from .common import add_can_arguments, non_negative_float, period_seconds, positive_float
+from .reality_options import add_reality_arguments, reality_options
 
 #: Keys of the pendant on a terminal.
 PENDANT_KEYS = {"e": "estop", "i": "idle", "a": "activate", "s": "status", "q": "quit"}
@@ -216,6 +224,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "touches the ball while a rollout is still scored)")
     group.add_argument("--seconds", type=positive_float, default=None,
                        help="stop after this many seconds (default: until q / Ctrl-C)")
+    add_reality_arguments(parser, "reality (behind the bus; the host never reads it)")
     parser.set_defaults(func=run)
 
 
@@ -260,6 +269,7 @@ def run(args: argparse.Namespace) -> int:
 def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> int:
     interface, channel = getattr(args, "interface", None), getattr(args, "channel", None)
     scene = resolve_scene(args.scene)
+    reality = reality_options(args).get("reality")   # validated before the bus is opened
     robot = importlib.import_module("wamctl.robot")
     q0 = robot.HOME if args.pose == "home" else robot.START
     bus = host.open_bus(host.BusOptions(interface, channel, getattr(args, "bitrate", None)),
@@ -267,7 +277,7 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
     try:
         helper = (arms.BallAssistant() if args.assistant_wait is None
                   else arms.BallAssistant(arm_still_time=args.assistant_wait))
-        physics = arms.MujocoArm(scene=scene, period=args.period, q0=q0, assistant=helper)
+        physics = arms.MujocoArm(scene=scene, period=args.period, q0=q0, assistant=helper, reality=reality)
         if not (args.assistant if args.assistant is not None else physics.ball_position() is not None):
             physics.assistant = None
     except (ValueError, FileNotFoundError, TypeError) as err:
@@ -287,6 +297,7 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
          f"{args.scene or 'stand'}, {'zeroed' if args.zeroed else 'not zeroed'}, pucks "
          f"{'ready' if args.awake else 'in reset'}"
          f"{', assistant steadies the ball' if physics.assistant is not None else ''}"
+         f"{'' if reality is None else _reality_label(reality)}"
          f"{'' if args.auto_activate is None else f', operator re-activates after {args.auto_activate:g} s'}")
     if interface == "virtual":
         _say("note: the 'virtual' interface reaches only this process; use socketcan/vcan0 "
@@ -313,6 +324,11 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
         _say(f"the emulator stopped on an error: {wam.error!r}")
         return 1
     return 0
+
+
+def _reality_label(reality: dict[str, Any]) -> str:
+    seed = reality.get("seed")
+    return f", reality {reality.get('name')}" + ("" if seed is None else f" (seed {seed})")
 
 
 class _Session:

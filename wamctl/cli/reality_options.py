@@ -21,9 +21,9 @@ from ..errors import ConfigError
 from .common import number_in
 
 
-def add_reality_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add ``--reality`` and ``--reality-seed`` to ``parser``."""
-    group = parser.add_argument_group("reality (--backend sim)")
+def add_reality_arguments(parser: argparse.ArgumentParser, title: str = "reality (--backend sim)") -> None:
+    """Add ``--reality`` and ``--reality-seed`` to ``parser`` (in a group called ``title``)."""
+    group = parser.add_argument_group(title)
     group.add_argument("--reality", default=None, metavar="NAME|FILE",
                        help="simulate an arm that differs from the model: a shipped profile (lab, "
                             "nominal) or a JSON profile (see wamctl.drivers.sim.reality.profile)")

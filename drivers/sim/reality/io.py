@@ -41,8 +41,19 @@ Noise is drawn from ``numpy.random.default_rng([reality.noise_seed, k])`` for
 the *k*-th reset, so an episode's noise is reproducible and episodes differ.
 
 Pure plant-side effects (torque constants, stiction) are also offered alone
-(:meth:`RealityIO.plant`) for a simulator that does its own timing and
-sensing (the virtual WAM: delay and encoder noise belong to its bus frames).
+(:meth:`RealityIO.plant`) for a simulator that does its own timing.
+
+Behind the bus (``sensing="pucks"``, the virtual WAM's arm) the layer stops
+where the pucks start: :meth:`RealityIO.measure` adds the encoder noise to the
+joint angles, mapped through the transmission so that the pucks' own floor to
+counts gives exactly ``floor(J2MP q CTS / 2 pi + noise)``, the in-process
+reading; it neither quantises (the pucks do) nor estimates the velocity (the
+CAN host does, from the counts it receives), and the true joint velocity stays
+for the emulator's extrapolation. The actuation delay applies to
+:meth:`RealityIO.actuate` (one simulated period per torque pair, the
+emulator's ``torque`` pacing); on the wall clock (``clock`` pacing,
+:meth:`RealityIO.plant` only) the delay is the bus's own, the time between the
+host's position request and its torque frames.
 """
 from __future__ import annotations
 
@@ -60,6 +71,8 @@ from .profile import Reality
 #: ``VELOCITY_CUTOFF``): the in-process reality estimates velocities from
 #: encoder counts the way the host does (a test keeps the two equal).
 HOST_VELOCITY_CUTOFF = 1000.0
+#: Where :class:`RealityIO` hands over: to the host in-process, or to the emulated pucks.
+SENSING = ("host", "pucks")
 #: Time comparisons on the control-period grid [s].
 _EPS = 1e-9
 
@@ -83,11 +96,19 @@ class RealityIO:
         tracker runs ``mj_kinematics`` first); None: the scene has no ball.
     transmission : Transmission
         Joint/motor maps (default: the 7-DOF WAM's).
+    sensing : {"host", "pucks"}
+        ``"host"``: :meth:`measure` gives what the CAN host reads (counts floored,
+        velocity estimated); ``"pucks"``: the noisy joint angles the emulated
+        pucks count (see the module docstring).
     """
 
     def __init__(self, reality: Reality, model: mujoco.MjModel, data: mujoco.MjData,
                  qpos_adr: np.ndarray, dof_adr: np.ndarray, ctrl_ids: np.ndarray, period: float,
-                 ball_position: object = None, transmission: Transmission = WAM7_TRANSMISSION) -> None:
+                 ball_position: object = None, transmission: Transmission = WAM7_TRANSMISSION,
+                 sensing: str = "host") -> None:
+        if sensing not in SENSING:
+            raise ValueError(f"sensing must be one of {', '.join(SENSING)}, got {sensing!r}")
+        self.sensing = sensing
         self.reality = reality
         self._m, self._d = model, data
         self._qpos_adr, self._dof_adr, self._ctrl_ids = qpos_adr, dof_adr, ctrl_ids
@@ -110,6 +131,8 @@ class RealityIO:
         self._noise_counts = float(reality["encoders.noise_std_counts"])
         self._quantize = bool(reality["encoders.quantize"])
         self.encoders = self._quantize or self._noise_counts > 0.0
+        if sensing == "pucks":        # the pucks quantise, the host estimates velocities
+            self.encoders = self._noise_counts > 0.0
         cts = float(reality["encoders.counts_per_rev"])
         self._counts_per_rad = transmission.j2mp * (cts / (2.0 * np.pi))            # q -> counts
         self._rad_per_count = transmission.m2jp * (2.0 * np.pi / cts)               # counts -> q
@@ -187,6 +210,10 @@ class RealityIO:
             self._track(state.t)
         if not self.encoders:
             return
+        if self.sensing == "pucks":
+            noise = self._rng.normal(0.0, self._noise_counts, len(self._qpos_adr))
+            state.q[:] = state.q + self._rad_per_count @ noise
+            return
         dt = state.t - self._t_prev
         if dt <= _EPS:
             state.q[:] = self._q_prev
@@ -237,4 +264,4 @@ class RealityIO:
         return {**self.reality.summary(), "resets": self._resets}
 
 
-__all__ = ["HOST_VELOCITY_CUTOFF", "RealityIO"]
+__all__ = ["HOST_VELOCITY_CUTOFF", "SENSING", "RealityIO"]
