@@ -90,6 +90,9 @@ class MujocoBackend(Backend):
         ``write()`` and ``ball_position()`` see passes through its sensors and
         actuators (:mod:`wamctl.drivers.sim.reality`). A mapping is a resolved
         reality as a run records it (``describe()["reality"]``).
+        A sequence of draws (:class:`~wamctl.drivers.sim.reality.randomize.RealityDraws`
+        or its JSON form) is domain randomisation: draw 0 from the start, the next
+        draw at every :meth:`reset`.
     reality_sensing : {"host", "pucks"}
         Where the reality's sensors hand over: ``"host"`` (default) reads as
         the CAN host would; ``"pucks"`` is the arm behind the virtual WAM's
@@ -110,21 +113,14 @@ class MujocoBackend(Backend):
         super().__init__(period)
         self.realtime = bool(realtime)
         self.lockstep = not self.realtime
-        self.reality, scene, applied = _with_reality(scene, reality)
-        self._model, self.scene_name = load_scene(scene)
-        self.physics_dt, self.n_substeps = choose_physics_dt(
-            self.period, float(self._model.opt.timestep), physics_dt)
-        self._model.opt.timestep = self.physics_dt
-        self._data = mujoco.MjData(self._model)
-        self._qpos_adr, self._qvel_adr = self._arm_addresses(self._model)
-        self._ctrl_ids, self._ctrl_low, self._ctrl_high = self._arm_motors(self._model)
+        self._sensing = reality_sensing
+        self._scene_given = scene
+        self._draws, reality = _reality_draws(reality)
+        self._draw_index = 0
+        self._physics_dt_given = physics_dt
         self._rng = np.random.default_rng(seed)
         self._seeded = seed is not None
         self.initial_noise = float(initial_noise)
-        self._monitor = InstabilityMonitor(self._model, self._data)
-        self._ball_ref = self._find_ball(self._model, self._data)
-        # live views (MjData's buffers never move): no per-tick attribute lookups
-        self._qpos, self._qvel = self._data.qpos, self._data.qvel
         self._state = JointState()
         self._tau = np.zeros(N_JOINTS)        # torque held by the zero-order hold
         self._finite = np.zeros(N_JOINTS, dtype=bool)
@@ -136,12 +132,28 @@ class MujocoBackend(Backend):
         self._viewer: Any = None
         self._viewer_threads: list[threading.Thread] = []
         self._unstable: BackendFault | None = None   # survives activate(); only reset() clears it
+        self._compile(reality)
+
+    def _compile(self, reality: Any) -> None:
+        """Build model, data and the reality's I/O for the scene with ``reality`` (or none)."""
+        self.reality, scene, applied = _with_reality(self._scene_given, reality)
+        self._model, self.scene_name = load_scene(scene)
+        self.physics_dt, self.n_substeps = choose_physics_dt(
+            self.period, float(self._model.opt.timestep), self._physics_dt_given)
+        self._model.opt.timestep = self.physics_dt
+        self._data = mujoco.MjData(self._model)
+        self._qpos_adr, self._qvel_adr = self._arm_addresses(self._model)
+        self._ctrl_ids, self._ctrl_low, self._ctrl_high = self._arm_motors(self._model)
+        self._monitor = InstabilityMonitor(self._model, self._data)
+        self._ball_ref = self._find_ball(self._model, self._data)
+        # live views (MjData's buffers never move): no per-tick attribute lookups
+        self._qpos, self._qvel = self._data.qpos, self._data.qvel
         self._io: Any = None
+        self._reality_applied = applied
         if self.reality is not None:
             from .reality.io import RealityIO
             self._io = RealityIO(self.reality, self._model, self._data, self._qpos_adr, self._qvel_adr,
-                                 self._ctrl_ids, self.period, self._ball_reader(), sensing=reality_sensing)
-            self._reality_applied = applied
+                                 self._ctrl_ids, self.period, self._ball_reader(), sensing=self._sensing)
 
     # -- scene checks ------------------------------------------------------------
     @staticmethod
@@ -444,6 +456,11 @@ class MujocoBackend(Backend):
             raise LifecycleError("sim: reset() before open()")
         self.fault = self._unstable = None
         self.held_command = None   # the held torque is dropped: the next run starts from zero
+        if self._draws is not None:   # domain randomisation: every rollout on a new arm
+            if self._viewer is not None:
+                raise LifecycleError("sim: the viewer cannot follow a randomised model")
+            self._draw_index += 1
+            self._compile(self._draws.reality(self._draw_index))
         self._reset_state(q, dq)
         return self._state
 
@@ -561,6 +578,20 @@ class MujocoBackend(Backend):
             raise ValueError("resolve_reality needs a profile")
         return reality.to_dict(record=True)
 
+    @staticmethod
+    def resolve_randomization(profile: Any, seed: int) -> dict[str, Any]:
+        """Domain randomisation over a profile's ranges (name, file or mapping), seeded
+        with ``seed``, as the JSON object ``reality=`` takes and a run records.
+
+        Raises
+        ------
+        ConfigError
+            A bad profile, or one without ranges.
+        """
+        from .reality.randomize import resolve_draws
+
+        return resolve_draws(profile, seed)
+
     def describe(self) -> dict[str, Any]:
         info = super().describe()
         info.update(scene=self.scene_name, physics_dt_s=self.physics_dt,
@@ -573,7 +604,22 @@ class MujocoBackend(Backend):
         if self.reality is not None:
             info["reality"] = self.reality.to_dict(record=True)
             info["reality_applied"] = self._reality_applied
+        if self._draws is not None:
+            info["randomize"] = {"profile": self._draws.profile.name, "seed": self._draws.seed,
+                                 "draw": self._draw_index}
         return info
+
+
+def _reality_draws(reality: Any) -> tuple[Any, Any]:
+    """``(RealityDraws or None, the reality to start with)`` for the ``reality=`` option."""
+    if reality is None:
+        return None, None
+    from .reality.randomize import RealityDraws, is_draws
+
+    if not is_draws(reality):
+        return None, reality
+    draws = reality if isinstance(reality, RealityDraws) else RealityDraws.from_dict(reality)
+    return draws, draws.reality(0)
 
 
 def _with_reality(scene: SceneLike, reality: Any) -> tuple[Any, SceneLike, dict[str, Any]]:

@@ -34,7 +34,7 @@ from typing import Any
 from .. import __version__
 from ..errors import ConfigError, RunDirectoryError
 from .common import add_backend_arguments, backend_options, non_negative_float, positive_int
-from .reality_options import add_reality_arguments, reality_options
+from .reality_options import add_reality_arguments, add_transfer_arguments, reality_options, transfer_config
 
 #: Version tag of ``config.json``.
 RUN_FORMAT = "wamctl.run/2"
@@ -46,7 +46,7 @@ BLIND_DIR = "blind"
 DEFAULT_NOISY_STARTS = 3
 #: Options that shape a run; with --resume they come from its config.json.
 RUN_OPTIONS = ("method", "seed", "run_dir", "demo", "sigma", "hold", "attempts", "world_noise", "eval_every",
-               "blind", "reality", "reality_seed")
+               "blind", "reality", "reality_seed", "init", "randomize")
 
 
 def _sigma(text: str) -> list[float]:
@@ -71,6 +71,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="the learner (default power; blind: perturb θ0, never learn)")
     add_backend_arguments(parser)
     add_reality_arguments(parser)
+    add_transfer_arguments(parser)
     parser.add_argument("--rollouts", type=positive_int, default=None,
                         help="learning rollouts in total after rollout 0, counting resumed ones "
                              "(default: the task's, 100 for ballcup)")
@@ -194,6 +195,7 @@ def new_config(args: argparse.Namespace) -> dict[str, Any]:
     }
     if demo_meta is not None:
         config["demo"] = demo_meta
+    config = transfer_config(args, json.loads(json.dumps(config, default=_json_default)))
     return json.loads(json.dumps(config, default=_json_default))
 
 

@@ -14,6 +14,7 @@ it behind the bus).
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 from typing import Any
 
 from ..backend import backend_class
@@ -57,4 +58,47 @@ def reality_options(args: argparse.Namespace) -> dict[str, Any]:
     return {"reality": resolve(name, seed)}
 
 
-__all__ = ["add_reality_arguments", "reality_options"]
+def add_transfer_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add ``--init RUN_DIR`` and ``--randomize NAME|FILE`` (``wamctl learn``)."""
+    group = parser.add_argument_group("transfer")
+    group.add_argument("--init", type=Path, default=None, metavar="RUN_DIR",
+                       help="start from the policy a stored run learned: its mean, and its exploration "
+                            "when the learner is the same and --sigma is not given (e.g. a sim run, "
+                            "continued on --backend can)")
+    group.add_argument("--randomize", default=None, metavar="NAME|FILE",
+                       help="sim only: domain randomisation, every rollout on a new arm drawn from the "
+                            "ranges of a reality profile (lab, or a JSON profile), seeded by --seed")
+
+
+def transfer_config(args: argparse.Namespace, config: dict[str, Any]) -> dict[str, Any]:
+    """``config`` of a new run with ``--init`` and ``--randomize`` applied (a changed copy).
+
+    Raises
+    ------
+    ConfigError
+        A run that cannot be started from, randomisation off the sim backend or
+        together with ``--reality``, a bad profile.
+    """
+    init = getattr(args, "init", None)
+    randomize = getattr(args, "randomize", None)
+    if init is not None:
+        if getattr(args, "demo", None) is not None:
+            raise ConfigError("--init takes the policy (and its DMP) from the run; do not give --demo too",
+                              field="--demo", value=str(args.demo))
+        from ..transfer import init_config
+
+        config = init_config(config, init, keep_hyper=getattr(args, "sigma", None) is not None)
+    if randomize is not None:
+        backend = config.get("backend")
+        if backend is None or backend.get("name") != "sim":
+            raise ConfigError("domain randomisation draws simulated arms: use --backend sim",
+                              field="--randomize", value=randomize)
+        if getattr(args, "reality", None) is not None:
+            raise ConfigError("--randomize draws a new reality for every rollout; do not give --reality too",
+                              field="--randomize", value=randomize)
+        resolve = backend_class("sim").resolve_randomization  # type: ignore[attr-defined]
+        config = dict(config, backend={**backend, "reality": resolve(randomize, int(config.get("seed") or 0))})
+    return config
+
+
+__all__ = ["add_reality_arguments", "add_transfer_arguments", "reality_options", "transfer_config"]
