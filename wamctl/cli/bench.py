@@ -16,6 +16,7 @@ BENCHES = (
     "wamctl.bench.ballcup",
     "wamctl.bench.can",
     "wamctl.bench.faults",
+    "wamctl.bench.transfer",
 )
 
 
