@@ -181,3 +181,89 @@ def test_emulate_runs_a_drawn_reality_and_says_so(capsys):
     assert main(["emulate", "-i", "virtual", "-c", f"e-{uuid.uuid4().hex}", "--reality", "lab",
                  "--reality-seed", "7", "--seconds", "0.2"]) == 0
     assert "reality lab (seed 7)" in capsys.readouterr().err
+
+
+#: Wall clock against lockstep, one Ball-in-a-Cup episode at 100 Hz: the CAN start is a
+#: move and a wait for a still ball (the lockstep one a reset), the frames act at their bus
+#: times, so the arm's path differs by this much at most [rad], mean over ticks and joints
+#: (against the reality's own effect: mean 1e-2 rad between this reality and the nominal arm).
+WALL_CLOCK_MEAN = 5e-3
+
+
+@pytest.mark.slow
+def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lockstep():
+    """The emulator in clock pacing (the arm on the wall clock, every frame at its bus time)
+    against the in-process lockstep sim, the same reality (lab without its one-tick delay:
+    on the wall clock the delay is the bus's own): the joint path agrees to WALL_CLOCK_MEAN
+    and is further from the nominal arm's. At 100 Hz and with a light string, as the
+    emulator thread shares this process. A rollout the host's stalls stopped (a loop
+    overrun in an attempt, after which the idled arm sinks and later attempts start from
+    anywhere: the episode says so) cannot be compared: skipped, naming it."""
+    import socket
+
+    from wamctl import robot
+    from wamctl.backend import create_backend
+    from wamctl.dmp import DMP
+    from wamctl.errors import WamError
+    from wamctl.store import Demonstration
+    from wamctl.tasks.ballcup import DEFAULT_DEMO
+    from wamctl.tasks.ballcup.episode import BallCupEpisode, EpisodeSettings
+    from wamctl.tasks.ballcup.scene import BallCupConfig, build_spec, scene_options
+
+    period = 0.01
+    reality = load_reality("lab").with_values({"actuation.delay_ticks": 0}, None).to_dict(record=True)
+    light = BallCupConfig(n_segments=5, string_contacts=False)
+    dmp = DMP.from_dict({**Demonstration.load(DEFAULT_DEMO).dmp, "dt": period})
+    # the tracker's 1 mm noise differentiated at 100 Hz is ~0.3 m/s of "speed": the still-ball
+    # test of the hardware start needs a threshold above it; stiction leaves J6 ~2 mrad off
+    settings = EpisodeSettings(attempts=8, start_tolerance=5e-3, ball_still_speed=5.0)
+
+    def lockstep(real):
+        sim = create_backend("sim", period=period, scene=scene_options(light), reality=real)
+        sim.open()
+        try:
+            return BallCupEpisode(sim, dmp, light, settings, notify=lambda _: None).run_episode(dmp.get_params())
+        finally:
+            sim.close()
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        address = f"127.0.0.1:{s.getsockname()[1]}"
+    channel = f"bus-{uuid.uuid4().hex}"
+    wam_bus, host_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
+    physics = MujocoArm(scene=build_spec(light), q0=robot.START, period=period, reality=reality)
+    wam = VirtualWam(wam_bus, physics, pacing="clock", zeroed=True, awake=True, ball_udp=address,
+                     auto_activate=0.2).start()
+    backend = CanBackend(bus=host_bus, ball_udp=address, period=period, **OPTIONS)
+    lost: list[str] = []
+    try:
+        backend.open()
+        wam.press("activate")
+        try:
+            over_can = BallCupEpisode(backend, dmp, light, settings, notify=lost.append).run_episode(dmp.get_params())
+        except WamError as err:
+            # an attempt lost to a stall idles the pucks, and the arm sinks until the operator
+            # re-activates it: a later start may then find it anywhere
+            if "overrun" in str(err) or any("overrun" in m for m in lost):
+                pytest.skip(f"the host's stalls stopped the rollout ({len(lost)} attempts lost: "
+                            f"{lost[:1]}): {err}")
+            raise
+        described = backend.describe()
+    finally:
+        backend.close()
+        wam.stop()
+        physics.close()
+        wam_bus.shutdown()
+        host_bus.shutdown()
+    if over_can.failed and "overrun" in over_can.info["fault"]["message"]:
+        pytest.skip(f"the host stalled in the movement: {over_can.info['fault']['message']}")
+    assert not over_can.failed, over_can.info["fault"]
+    same, nominal = lockstep(reality), lockstep(None)
+    q_can, q_sim, q_nom = over_can.arrays["q"], same.arrays["q"], nominal.arrays["q"]
+    n = min(len(q_can), len(q_sim))
+    apart = float(np.abs(q_can[:n] - q_sim[:n]).mean())
+    print("wall-clock vs lockstep", apart, "nominal", float(np.abs(q_nom[:n] - q_sim[:n]).mean()),
+          "worst", float(np.abs(q_can[:n] - q_sim[:n]).max()))
+    assert apart < WALL_CLOCK_MEAN, apart
+    assert float(np.abs(q_nom[:n] - q_sim[:n]).mean()) > 2 * apart
+    assert "reality" not in json.dumps(described, default=str) + json.dumps(over_can.info, default=str)
