@@ -262,8 +262,6 @@ def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lo
     q_can, q_sim, q_nom = over_can.arrays["q"], same.arrays["q"], nominal.arrays["q"]
     n = min(len(q_can), len(q_sim))
     apart = float(np.abs(q_can[:n] - q_sim[:n]).mean())
-    print("wall-clock vs lockstep", apart, "nominal", float(np.abs(q_nom[:n] - q_sim[:n]).mean()),
-          "worst", float(np.abs(q_can[:n] - q_sim[:n]).max()))
     assert apart < WALL_CLOCK_MEAN, apart
     assert float(np.abs(q_nom[:n] - q_sim[:n]).mean()) > 2 * apart
     assert "reality" not in json.dumps(described, default=str) + json.dumps(over_can.info, default=str)

@@ -112,3 +112,21 @@ def test_bench_transfer_prints_one_json_object_and_a_figure(capsys, tmp_path):
     assert report["conditions"]["identify_replan"]["sim_rollouts_per_reality"][0] >= 2 + 1
     assert report["identification_abs_error_median"]["string.length_rel"] < 0.005
     assert out.is_file() and report["figure"] == str(out)
+
+
+def test_the_posterior_profile_narrows_what_was_identified_and_keeps_the_rest():
+    from wamctl.drivers.sim.reality.adapt import posterior_profile
+    from wamctl.drivers.sim.reality.randomize import RealityDraws
+
+    lab = load_reality("lab")
+    values = {"links.mass_rel": np.full(7, 0.02), "string.length_rel": -0.03}
+    std = {"links.mass_rel": np.full(7, 0.01)}
+    post = posterior_profile(lab, values, std)
+    low, high = post.ranges["links.mass_rel"]
+    np.testing.assert_allclose(low, 0.0, atol=1e-12)
+    np.testing.assert_allclose(high, 0.04)
+    assert post.ranges["string.length_rel"][0] == pytest.approx(-0.04)
+    assert post.ranges["string.ball_mass_rel"] == lab.ranges["string.ball_mass_rel"]
+    drawn = RealityDraws.from_dict(RealityDraws(post, 1).to_dict()).reality(4)
+    assert np.all((drawn["links.mass_rel"] >= 0.0) & (drawn["links.mass_rel"] <= 0.04))
+    assert -0.04 <= drawn["string.length_rel"] <= -0.02

@@ -13,10 +13,12 @@ The method (:func:`identify_then_replan`)
    cup, so the tracked distance from the ball to the rim at the first tick,
    against the same distance in the nominal simulation at the same pose, gives
    the string length error, ``e_L = (d_real - d_nominal) / L``.
-4. *Re-plan*: PoWER in a simulator set to the identified arm (the profile's
-   values for everything not identified: sensors, delay, ball mass), from the
-   transferred policy, until its mean succeeds in 9 of 10 simulated evaluations
-   or the simulation budget is spent.
+4. *Re-plan*: PoWER in simulation randomised over what is still uncertain
+   (:func:`posterior_profile`: the identified values within two posterior
+   deviations, the profile's ranges for what one rollout does not identify:
+   ball mass, sensors, delay, centres of mass), every simulated rollout on a
+   new draw, from the transferred policy, until its mean succeeds in 9 of 10
+   simulated executions (each on another draw) or the budget is spent.
 5. *Execute*: PoWER continues on the real arm from the re-planned policy (the
    protocol of every condition, :func:`power_protocol`), the rollout of step 1
    counted.
@@ -65,6 +67,7 @@ import numpy as np
 
 from .identify import EpisodeLog, identify_arm
 from .profile import Reality, resolve_reality
+from .randomize import RealityDraws
 
 #: Consistent success: this many successes of the mean ...
 CONFIRM_NEEDED = 9
@@ -193,6 +196,37 @@ def within_ranges(profile: Reality, values: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+#: Identified fields whose posterior narrows the re-planning's randomisation (per joint or
+#: scalar); the centres of mass keep the profile's range (one swing hardly informs them).
+NARROWED = ("links.mass_rel", "friction.coulomb_delta_Nm", "friction.viscous_rel", "motors.torque_constant_rel",
+            "string.length_rel")
+#: Half-width of a narrowed range, in posterior standard deviations.
+POSTERIOR_WIDTH = 2.0
+#: Standard deviation of the string length estimate (the tracker's noise over the hanging
+#: distance, ~1-2 mm of 0.4 m; measured 3e-4 on drawn realities).
+STRING_STD = 0.005
+
+
+def posterior_profile(base: Reality, values: dict[str, Any], std: dict[str, Any]) -> Reality:
+    """The re-planning's randomisation: the identified ``values`` as the profile's values,
+    ranges of +-POSTERIOR_WIDTH posterior deviations around them (inside the profile's
+    ranges) for :data:`NARROWED` fields, the profile's own ranges for everything else
+    (ball mass, sensors, delay, centres of mass: what one rollout does not identify)."""
+    ranges = dict(base.ranges)
+    for path in NARROWED:
+        if path not in values or path not in base.ranges:
+            continue
+        low, high = base.ranges[path]
+        centre = np.asarray(values[path], dtype=float)
+        half = POSTERIOR_WIDTH * np.asarray(std.get(path, STRING_STD), dtype=float)
+        lo = np.clip(centre - half, low, high)
+        hi = np.clip(centre + half, low, high)
+        ranges[path] = (np.broadcast_to(lo, np.shape(low)).copy(), np.broadcast_to(hi, np.shape(high)).copy())
+    identified = base.with_values(values, None)
+    return Reality(f"{base.name}-identified", identified.values, ranges, None,
+                   f"{base.name} with the arm and string identified from a real rollout", base.sources, base.origin)
+
+
 @dataclass
 class Adapted:
     """What :func:`identify_then_replan` found and spent."""
@@ -228,8 +262,10 @@ def identify_then_replan(task: Any, first_real: Any, nominal_first: Any, theta: 
     fit = identify_arm([log], profile=base, delay_ticks=int(base["actuation.delay_ticks"]))
     e_length = string_length_error(first_real, nominal_first, task.config.string_length)
     values = {**{k: v for k, v in fit.values.items() if k in base.values}, "string.length_rel": e_length}
-    reality = base.with_values(within_ranges(base, values), None)
-    world = World(task, reality.to_dict(record=True))
+    values = within_ranges(base, values)
+    reality = base.with_values(values, None)
+    posterior = posterior_profile(base, values, fit.std)
+    world = World(task, RealityDraws(posterior, int(seed)).to_dict())
     try:
         sim = power_protocol(world, theta, hyper, seed, sim_budget)
     finally:
@@ -239,5 +275,5 @@ def identify_then_replan(task: Any, first_real: Any, nominal_first: Any, theta: 
     return Adapted(reality, sim.mean, sim, identified)
 
 
-__all__ = ["CONFIRM_NEEDED", "CONFIRM_WINDOW", "Adapted", "ProtocolResult", "World", "identify_then_replan",
-           "power_protocol", "string_length_error", "within_ranges"]
+__all__ = ["CONFIRM_NEEDED", "CONFIRM_WINDOW", "NARROWED", "POSTERIOR_WIDTH", "Adapted", "ProtocolResult", "World",
+           "identify_then_replan", "posterior_profile", "power_protocol", "string_length_error", "within_ranges"]
