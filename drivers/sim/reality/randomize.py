@@ -15,7 +15,13 @@ same on every machine. The sim backend takes it as its ``reality`` option (the
 JSON form of :meth:`RealityDraws.to_dict`, which a run's ``config.json``
 records) and switches to the next draw at every ``reset()``, i.e. at every
 rollout's start; the model is compiled anew (~20 ms for the Ball-in-a-Cup
-scene against ~0.4 s for a rollout).
+scene against ~0.4 s for a rollout). Evaluations of the mean reset too, so they
+judge the policy across draws; a rollout attempt repeated after a transient
+fault starts on the next draw.
+
+Known limit: the backend counts its own resets, so a run continued with
+``--resume`` draws from the start of the sequence again; its stored rollouts
+are unchanged, but it does not meet the same arms an uninterrupted run would.
 """
 from __future__ import annotations
 
