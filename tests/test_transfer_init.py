@@ -72,7 +72,7 @@ def test_init_with_another_learner_or_sigma_keeps_its_own_exploration(source_run
     (["--randomize", "nominal"], "ranges"),
     (["--randomize", "lab", "--reality", "lab"], "--randomize"),
     (["--randomize", "lab", "--backend", "can", "-i", "virtual", "-c", "x"], "--randomize"),
-    (["--randomize", "nosuch"], "nosuch"),
+    (["--randomize", "nosuch"], "--randomize, value 'nosuch'"),
 ])
 def test_bad_transfer_options_exit_2_naming_them(source_run, capsys, args, needle):
     from wamctl.tasks.ballcup import DEFAULT_DEMO

@@ -276,7 +276,7 @@ def builtin_profiles() -> list[str]:
     return sorted(p.stem for p in PROFILES_DIR.glob("*.json"))
 
 
-def load_reality(spec: str | Path) -> Reality:
+def load_reality(spec: str | Path, option: str = "--reality") -> Reality:
     """A shipped profile by name (``"lab"``, ``"nominal"``) or a JSON file.
 
     Raises
@@ -291,7 +291,7 @@ def load_reality(spec: str | Path) -> Reality:
         path = PROFILES_DIR / f"{text}.json"
     elif not path.is_file():
         raise ConfigError(f"not a reality profile name ({', '.join(builtin_profiles())}) or a JSON "
-                          f"file", source="--reality", value=text)
+                          f"file", source=option, value=text)
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as err:
@@ -319,7 +319,7 @@ def resolve_reality(spec: str | Path | Mapping[str, Any] | Reality | None,
     elif isinstance(spec, Mapping):
         reality = _parse(spec, source, "reality")
     else:
-        reality = load_reality(spec)
+        reality = load_reality(spec, option=source if source.startswith("--") else "--reality")
     return draw(reality, seed) if seed is not None else reality
 
 
