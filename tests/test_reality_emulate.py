@@ -186,8 +186,10 @@ def test_emulate_runs_a_drawn_reality_and_says_so(capsys):
 #: Wall clock against lockstep, one Ball-in-a-Cup episode at 100 Hz: the CAN start is a
 #: move and a wait for a still ball (the lockstep one a reset), the frames act at their bus
 #: times, so the arm's path differs by this much at most [rad], mean over ticks and joints
-#: (against the reality's own effect: mean 1e-2 rad between this reality and the nominal arm).
-WALL_CLOCK_MEAN = 5e-3
+#: (measured 0.8-2.7e-3 in three runs on a loaded 2-core host, worst tick 1-2e-2; the
+#: reality's own effect, this reality against the nominal arm: 6.2e-3). The ball's flight
+#: after the rim is chaotic: its outcome is not compared.
+WALL_CLOCK_MEAN = 4e-3
 
 
 @pytest.mark.slow
@@ -263,5 +265,5 @@ def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lo
     n = min(len(q_can), len(q_sim))
     apart = float(np.abs(q_can[:n] - q_sim[:n]).mean())
     assert apart < WALL_CLOCK_MEAN, apart
-    assert float(np.abs(q_nom[:n] - q_sim[:n]).mean()) > 2 * apart
+    assert float(np.abs(q_nom[:n] - q_sim[:n]).mean()) > 1.5 * apart
     assert "reality" not in json.dumps(described, default=str) + json.dumps(over_can.info, default=str)
