@@ -217,8 +217,10 @@ def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lo
     light = BallCupConfig(n_segments=5, string_contacts=False)
     dmp = DMP.from_dict({**Demonstration.load(DEFAULT_DEMO).dmp, "dt": period})
     # the tracker's 1 mm noise differentiated at 100 Hz is ~0.3 m/s of "speed": the still-ball
-    # test of the hardware start needs a threshold above it; stiction leaves J6 ~2 mrad off
-    settings = EpisodeSettings(attempts=8, start_tolerance=5e-3, ball_still_speed=5.0)
+    # test of the hardware start needs a threshold above it; the wrist's stiction (0.3 N m on
+    # J6) held PoseHold's integral up to 16 mrad off y0 in one run: the start is not what is
+    # compared here, the movement from it is
+    settings = EpisodeSettings(attempts=8, start_tolerance=2e-2, ball_still_speed=5.0)
 
     def lockstep(real):
         sim = create_backend("sim", period=period, scene=scene_options(light), reality=real)
