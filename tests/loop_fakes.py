@@ -172,7 +172,8 @@ class ProbeRunner:
                     while True:
                         time.sleep(3600)
 
-        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        # no stall policy: what is tested is the watcher, not how this host schedules the ticks
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period), stall=None)
         return loop.run(Hang(ArmDynamics()), 10 ** 6)
 
     def run_briefly(self, ticks: int = 50):
@@ -181,7 +182,8 @@ class ProbeRunner:
         from wamctl.controllers import GravityCompensation
         from wamctl.loop import ControlLoop
 
-        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        # no stall policy: what is tested is what the child does between calls, not this host
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period), stall=None)
         result = loop.run(GravityCompensation(ArmDynamics()), ticks)
         return {"fault": None if result.fault is None else result.fault.quantity,
                 "active": self.backend.is_active}
@@ -208,7 +210,8 @@ class ProbeRunner:
                 while tick == ticks_before:
                     pass
 
-        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period))
+        # no stall policy: what is tested is the watcher, not how this host schedules the ticks
+        loop = ControlLoop(self.backend, ArmDynamics(), clock=WallClock(self.backend.period), stall=None)
         return loop.run(Spin(ArmDynamics()), 10 ** 6)
 
     def stop_in_a_loop(self):

@@ -345,6 +345,7 @@ def test_world_noise_needs_a_simulator():
         BallCupEpisode(robot_like, dmp, world_noise=WorldNoise())
 
 
+@pytest.mark.wallclock
 def test_an_episode_over_can_takes_the_ball_from_udp_only():
     """The same episode code on the CAN backend against the virtual WAM (MuJoCo
     behind the pucks, ball-in-a-cup scene, ball positions over loopback UDP): the

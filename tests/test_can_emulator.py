@@ -470,6 +470,7 @@ NOISY_HOST = ["--reply-timeout", "0.0014", "--max-missed", "5"]
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_status_and_move_drive_the_emulator_in_its_own_process_with_backend_can(capsys):
     """``wamctl status`` and ``wamctl move`` with ``--backend can`` against the virtual WAM
     in a real-time process of its own (:class:`EmulatorProcess`) over a bus that crosses

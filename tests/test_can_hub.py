@@ -243,6 +243,7 @@ def _fifo_if_permitted() -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
     """``wamctl hub`` + ``wamctl emulate`` + ``wamctl status`` and ``wamctl move start``,
     each its own process, as a user runs them in three terminals.
@@ -390,6 +391,7 @@ def test_a_client_in_bcm_mode_hears_nothing_but_may_still_send(hub):
         other.shutdown()
 
 
+@pytest.mark.wallclock
 def test_the_can_fail_safe_idles_an_active_wam_over_the_hub_from_its_quiet_handle(hub, monkeypatch):
     """CanFailSafe (the CAN backend's Backend.failsafe) opened on the hub, muted while the
     pucks talk, then engaged: every puck IDLE, the safety puck (read as ACTIVE) demoted."""

@@ -185,6 +185,7 @@ def test_a_demonstration_recorded_over_the_bus_imitates_as_well_as_the_simulated
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_wamctl_teach_over_the_bus_against_the_emulator_then_learn_from_it(tmp_path, capsys, sim_demo):
     """`wamctl teach --backend can` (its loop in a real-time child) against the virtual WAM in
     its own real-time process over a bus between processes (vcan0, else `wamctl hub`), the

@@ -87,6 +87,7 @@ def test_the_wall_clock_move_on_injected_time(capsys, monkeypatch):
     assert "overruns 0" in out and "late events 0" in out
 
 
+@pytest.mark.wallclock
 def test_move_on_the_wall_clock_runs_in_the_real_time_child(capsys):
     """`wamctl move home --realtime`: the loop in its real-time child, the host probe beside
     it. Functional, on the host's own wall clock: the move completes, or a stall the arm

@@ -10,6 +10,7 @@ from wamctl.campaign import bad_input
 from wamctl.cli import main
 
 
+@pytest.mark.wallclock
 def test_bench_faults_prints_one_json_object_with_every_section(capsys):
     # kill -9 and bad input have their own tests (test_faults_data, below): left out here
     code = main(["bench", "faults", "--quick", "--skip", "kill9", "--skip", "bad_input"])

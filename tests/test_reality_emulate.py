@@ -193,6 +193,7 @@ WALL_CLOCK_MEAN = 4e-3
 
 
 @pytest.mark.slow
+@pytest.mark.wallclock
 def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lockstep():
     """The emulator in clock pacing (the arm on the wall clock, every frame at its bus time)
     against the in-process lockstep sim, the same reality (lab without its one-tick delay:

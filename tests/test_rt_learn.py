@@ -75,6 +75,7 @@ def _run_until_not_the_hosts(argv, capsys, tries=3):
     return code, out, err
 
 
+@pytest.mark.wallclock
 def test_learning_on_the_wall_clock_runs_each_rollout_in_the_real_time_child(tmp_path, capsys):
     run_dir = tmp_path / "rt"
     argv = ["ballcup", "--realtime", "--rollouts", "1", "--eval-every", "1", "--blind", "0", "--hold", "0.2",
@@ -131,6 +132,7 @@ def test_faults_of_the_child_are_told_with_their_cause_and_kept_in_the_records(t
 
 
 # -- play on the wall clock ----------------------------------------------------------------------
+@pytest.mark.wallclock
 def test_play_on_the_wall_clock_runs_the_policy_in_the_real_time_child(capsys):
     from wamctl.tasks.ballcup import DEFAULT_DEMO
 

@@ -355,6 +355,7 @@ def test_the_watcher_tells_a_hang_from_a_host_that_keeps_the_child_off_its_cpu(s
     assert (verdict in got) if verdict else got == ""
 
 
+@pytest.mark.wallclock
 def test_the_child_stops_the_arm_and_closes_its_backend_when_the_parent_dies(tmp_path):
     """PR_SET_PDEATHSIG: the parent killed with -9 (no chance to clean up) -> SIGINT in the
     child -> its hold's loop stops the arm (the damping stop, idle) -> the backend is closed."""
@@ -420,6 +421,7 @@ def test_episode_runner_runs_lockstep_in_process_and_the_wall_clock_in_a_child(t
         assert runner.backend is None
 
 
+@pytest.mark.wallclock
 def test_the_teach_runner_moves_to_the_start_and_records_in_the_child():
     """What `wamctl teach --backend can` runs in its loop process, here on the real-time sim:
     the move to the start pose, the arm held while the parent speaks, then the recording."""
