@@ -46,7 +46,7 @@ SKIP: tuple[tuple[str, str], ...] = (
     (r"bench learning .*--runs 20\b", "minutes of compute (20 runs of each method)"),
     (r"bench learning .*--seeds 1-20\b", "about 75 CPU-minutes (20 runs x 200 rollouts of PoWER and blind sampling)"),
     (r"bench transfer --realities 10\b", "about an hour of compute (the full transfer measurement)"),
-    (r"--randomize lab --rollouts 300\b", "several CPU-minutes (300 randomised rollouts); tests/test_transfer*.py run it small"),
+    (r"--randomize lab --rollouts 300\b", "several CPU-minutes (300 randomised rollouts); the tests run it small"),
     (r"--init runs/dr\b", "needs runs/dr of the skipped 300-rollout line above; tests/test_transfer*.py run --init"),
 )
 
