@@ -176,3 +176,27 @@ def test_bench_ballcup_is_silent_on_stderr_with_q(capsys):
     assert main(["-q", *arguments]) == 0
     out, err = capsys.readouterr()
     assert json.loads(out) and err == ""
+
+
+def test_a_failed_rollout_s_reason_is_logged_above_the_bars(capsys):
+    """The bar shows FAILED only until its next update: the reason must stay on screen."""
+    import numpy as np
+
+    from wamctl.episodes import EpisodeResult
+    from wamctl.report import RichProgress
+    from wamctl.summary import RunSummary
+
+    configure_logging()
+    summary = RunSummary(seed=0)
+    summary.add(0.0, False, True)
+    failed = EpisodeResult(rewards=np.zeros(3), learner_rewards=np.zeros(3), info={"fault": {"quantity": "position",
+                                                              "message": "J7 position 3.1 rad exceeds limit 2.95 rad"}},
+                           failed=True)
+    clean = EpisodeResult(rewards=np.ones(3), learner_rewards=np.ones(3))
+    with RichProgress(total=2) as progress:
+        progress.update(1, failed, summary)
+        summary.add(1.0, False, False)
+        progress.update(2, clean, summary)
+    err = capsys.readouterr().err
+    assert err.count("rollout 1 failed (reward 0, kept in the run): J7 position 3.1 rad exceeds limit") == 1
+    assert "rollout 2 failed" not in err

@@ -136,6 +136,10 @@ class RichProgress:
             status += f"  successes {successes}"
         status += self._mean + ("  [red]FAILED[/red]" if episode.failed else "")
         self.progress.update(self.task, completed=max(0, index), status=status)
+        if episode.failed:   # the bar's next update overwrites FAILED: the reason stays above it
+            fault = episode.info.get("fault") or {}
+            reason = fault.get("message") or fault.get("quantity") or "no reason recorded"
+            log.warning("rollout %d failed (reward 0, kept in the run): %s", index, reason)
 
     def evaluated(self, evaluation: dict[str, Any], summary: RunSummary) -> None:
         ok = evaluation.get("success")
