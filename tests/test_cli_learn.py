@@ -327,3 +327,19 @@ def test_a_noisy_lab_is_seeded_per_rollout_and_evaluated_from_noisy_starts(tmp_p
     assert a.config["world_noise"] is True and a.config["task_options"]["world_noise"]["start_jitter"] > 0
     assert main(["learn", "ballcup", "--world-noise", "lab", "--backend", "can", "--rollouts", "1"]) == 2
     assert "world noise is simulated" in capsys.readouterr().err
+
+
+def test_a_run_stopped_by_a_fault_says_how_to_continue_it(tmp_path, capsys, monkeypatch):
+    """Every stop that can be resumed names the command that resumes it."""
+    from wamctl import episodes
+    from wamctl.errors import BackendError
+
+    def stop(self, total):
+        raise BackendError("the rollout was stopped 3 times in a row by faults that are not the motion's")
+
+    monkeypatch.setattr(episodes.EpisodeManager, "run", stop)
+    run = tmp_path / "run"
+    assert main(["learn", "reach", "--rollouts", "2", "--run-dir", str(run)]) == 1
+    err = capsys.readouterr().err
+    assert f"continue with --resume {run}" in err and "stopped 3 times in a row" in err
+    assert (run / "config.json").is_file()

@@ -28,12 +28,13 @@ import argparse
 import contextlib
 import datetime as _dt
 import json
+import logging
 import sys
 from pathlib import Path
 from typing import Any
 
 from .. import __version__
-from ..errors import ConfigError, RunDirectoryError
+from ..errors import ConfigError, RunDirectoryError, WamError
 from .common import add_backend_arguments, backend_options, non_negative_float, positive_int
 from .reality_options import add_reality_arguments, add_transfer_arguments, reality_options, transfer_config
 
@@ -352,6 +353,12 @@ def run(args: argparse.Namespace) -> int:
             print(f"wamctl learn: interrupted after {manager.n_done} rollouts; continue with "
                   f"--resume {store.path}", file=sys.stderr)
             return 130
+        except WamError:
+            # every finished rollout is stored before the learner moves on: the run can go on
+            logging.getLogger(__name__).warning("the run stopped after %d rollouts and is kept; once the cause "
+                                                "below is fixed, continue with --resume %s",
+                                                manager.n_done, store.path)
+            raise
     finally:
         session.close()
     label = {"ballcup": "Ball-in-a-Cup"}.get(config["task"], config["task"])
