@@ -465,8 +465,9 @@ def test_the_virtual_wam_publishes_the_simulated_ball_to_the_backend():
 
 
 # -- the CLI commands on --backend can ----------------------------------------------------------
-#: The README's options for a software bus between processes on a noisy host.
-NOISY_HOST = ["--reply-timeout", "0.0014", "--max-missed", "5"]
+#: The README's options for a software bus between processes, with an emulator that simulates
+#: a person or a ball beside the arm (its teach block).
+SLOW_EMULATOR = ["--reply-timeout", "0.0019", "--max-missed", "7"]
 
 
 @pytest.mark.slow
@@ -481,8 +482,12 @@ def test_status_and_move_drive_the_emulator_in_its_own_process_with_backend_can(
     from wamctl.cli import main
     from wamctl.drivers.can.emulator.process import EmulatorProcess, shared_bus
 
-    with shared_bus() as bus, EmulatorProcess(bus, pose="home", activate=True, auto_activate=0.3) as wam:
-        can_args = ["--backend", "can", "-i", bus["interface"], "-c", bus["channel"], *NOISY_HOST]
+    # torque pacing: the emulator simulates when a cycle's torques arrive, after it has
+    # answered; with clock pacing it simulates at every frame and, across the Python hub on a
+    # 2-core VM, answers past a 1.4 ms deadline (the README's measured limit of this host)
+    with shared_bus() as bus, EmulatorProcess(bus, pose="home", activate=True, auto_activate=0.3,
+                                              pacing="torque") as wam:
+        can_args = ["--backend", "can", "-i", bus["interface"], "-c", bus["channel"], *SLOW_EMULATOR]
         assert main(["status", *can_args, "--json"]) == 0
         capsys.readouterr()
         for _ in range(3):
@@ -496,7 +501,7 @@ def test_status_and_move_drive_the_emulator_in_its_own_process_with_backend_can(
         report = json.loads(capsys.readouterr().out)
         idled = wam.events("pucks_idle")
     # the move reached the start pose; then the command closed the backend, which idled
-    # the pucks, and the arm sank slowly (clock pacing: the emulated arm never stops)
+    # the pucks (torque pacing: the emulated arm stands still once no torques come)
     error = float(re.search(r"max \|error\| ([0-9.e+-]+) rad", captured.out).group(1))
     # SL's PD gains against the joints' dry friction leave up to f / Kp (0.04 rad at J7)
     from wamctl.robot import FRICTION, KP_SL
