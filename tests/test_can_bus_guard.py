@@ -78,11 +78,14 @@ BUS_OPENINGS = {
     # the hub's listening socket: bound to 127.0.0.1 only (test_can_hub)
     ("drivers/can/hub.py", "CanHub.__init__", "socket.socket"),
     # the hub probe: refuses any host but loopback before connecting
-    ("drivers/can/hub.py", "probe", "socket.create_connection"),
+    ("drivers/can/hub_wire.py", "probe", "socket.create_connection"),
+    # the bus the emulator serves itself: a CanHub (above: 127.0.0.1 only) with the pucks inside
+    ("drivers/can/emulator/process.py", "_serve", "on_hub.HubBus"),
+    ("wamctl/cli/emulate.py", "_serve_bus", "on_hub.HubBus"),
 }
 BUS_CONSTRUCTORS = ("can.Bus", "can.interface.Bus", "can.ThreadSafeBus", "interface.Bus",
                     "socket.socket", "socket.create_connection", "SocketcanBus", "VirtualBus",
-                    "SocketCanDaemonBus", "UdpMulticastBus")
+                    "SocketCanDaemonBus", "UdpMulticastBus", "HubBus")
 
 
 def test_every_place_a_bus_is_opened_is_listed_and_guarded():
@@ -92,7 +95,7 @@ def test_every_place_a_bus_is_opened_is_listed_and_guarded():
         if rel in ("drivers/can/ball_udp.py", "wamctl/campaign/network.py"):
             continue    # UDP ball stream (loopback enforced) and the audit itself: no CAN bus
         for where, callee in _calls(path):
-            if callee in BUS_CONSTRUCTORS or callee.endswith(".Bus"):
+            if callee in BUS_CONSTRUCTORS or callee.endswith((".Bus", ".HubBus")):
                 found.add((rel, where, callee))
     assert found == BUS_OPENINGS
 
@@ -213,7 +216,8 @@ class FakeSocketcand:
 
 
 def test_the_hub_says_it_is_a_software_bus_and_socketcand_does_not(monkeypatch):
-    from wamctl.drivers.can.hub import CanHub, Server, probe
+    from wamctl.drivers.can.hub import CanHub
+    from wamctl.drivers.can.hub_wire import Server, probe
 
     with CanHub(0) as hub:
         assert probe("127.0.0.1", hub.port) is Server.HUB

@@ -23,7 +23,8 @@ from can.interfaces.socketcand import socketcand as python_can_socketcand
 from hypothesis import given
 from hypothesis import strategies as st
 
-from wamctl.drivers.can.hub import JOIN_GRACE, LOOPBACK, CanHub, format_frame, parse_send
+from wamctl.drivers.can.hub import JOIN_GRACE, CanHub
+from wamctl.drivers.can.hub_wire import LOOPBACK, format_frame, parse_send
 
 PROJECT = Path(__file__).resolve().parents[1]
 CHILD_ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(

@@ -60,8 +60,6 @@ algorithm waits for a delayed acknowledgement.
 """
 from __future__ import annotations
 
-import enum
-import ipaddress
 import re
 import selectors
 import socket
@@ -70,11 +68,21 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
+from typing import Protocol
 
-#: Loopback only, by design: the hub is a test bench, not a network service.
-LOOPBACK = "127.0.0.1"
-#: The default TCP port (socketcand's own default is 29536).
-DEFAULT_PORT = 29536
+import can
+
+from .hub_wire import (
+    DEFAULT_PORT,
+    HUB_COMMAND,
+    HUB_PROTOCOL,
+    LOOPBACK,
+    MAX_COMMAND,
+    format_error,
+    format_frame,
+    parse_send,
+)
+
 #: A client that has not sent a frame is on the bus this long after its
 #: rawmode ``< ok >`` [s] (see the module docstring).
 JOIN_GRACE = 0.05
@@ -83,65 +91,10 @@ RECV_SIZE = 160
 #: ``SO_TIMESTAMP`` (Linux asm-generic value where the socket module lacks it).
 SO_TIMESTAMP = getattr(socket, "SO_TIMESTAMP", 29)
 _TIMEVAL = struct.Struct("@qq")
-#: Longest command accepted; python-can drops incomplete messages over 200 chars.
-MAX_COMMAND = 256
 #: Bytes queued for one slow client before its frames are dropped (an overrun,
 #: as a CAN controller whose receive buffer is full loses frames) [bytes].
 MAX_BACKLOG = 4 << 20
-#: Largest classic CAN payload [bytes].
-MAX_DLC = 8
-STANDARD_ID_MAX = 0x7FF
-EXTENDED_ID_MAX = 0x1FFFFFFF
 CHANNEL_NAME = re.compile(r"[A-Za-z0-9_.:-]{1,32}\Z")
-#: The command by which a client asks "are you wamctl's hub?" before opening a channel
-#: (a socketcand daemon, which may bridge real hardware, refuses it), and the answer's version.
-HUB_COMMAND = "wamctl_hub"
-HUB_PROTOCOL = 1
-#: How long :func:`probe` waits for the greeting and the answer [s].
-PROBE_TIMEOUT = 1.0
-
-
-def format_frame(can_id: int, extended: bool, data: bytes, timestamp: float) -> bytes:
-    """``< frame ID SECS.USECS DATA >`` as socketcand's raw mode sends it.
-
-    ``ID`` has 3 hex digits for a standard and 8 for an extended identifier
-    (python-can tells them apart by that length).
-    """
-    secs = int(timestamp)
-    usecs = min(int(round((timestamp - secs) * 1e6)), 999_999)
-    ident = f"{can_id:08X}" if extended else f"{can_id:03X}"
-    return f"< frame {ident} {secs}.{usecs:06d} {data.hex().upper()} >".encode("ascii")
-
-
-def format_error(error_class: int, timestamp: float) -> bytes:
-    """``< error CLASS SECS.USECS >``: an error frame (SocketCAN error class bits)."""
-    secs = int(timestamp)
-    usecs = min(int(round((timestamp - secs) * 1e6)), 999_999)
-    return f"< error {error_class & EXTENDED_ID_MAX:03X} {secs}.{usecs:06d} >".encode("ascii")
-
-
-def parse_send(tokens: list[str]) -> tuple[int, bool, bytes]:
-    """``["send", ID, DLC, B0, ...]`` -> (ID, extended, data).
-
-    Raises
-    ------
-    ValueError
-        Naming what is wrong: the ID's length or range, the DLC, or a byte.
-    """
-    if len(tokens) < 3:
-        raise ValueError("send needs an ID and a DLC")
-    ident, dlc_text, byte_texts = tokens[1], tokens[2], tokens[3:]
-    extended = len(ident) > 3     # socketcand: 8 digits mean an extended ID
-    can_id = int(ident, 16)
-    if not 0 <= can_id <= (EXTENDED_ID_MAX if extended else STANDARD_ID_MAX):
-        raise ValueError(f"ID {ident} out of range")
-    dlc = int(dlc_text, 16)
-    if not 0 <= dlc <= MAX_DLC:
-        raise ValueError(f"DLC {dlc_text} is not 0..{MAX_DLC}")
-    if len(byte_texts) != dlc:
-        raise ValueError(f"DLC {dlc} but {len(byte_texts)} data bytes")
-    data = bytes(int(b, 16) for b in byte_texts)    # int() range-checked by bytes()
-    return can_id, extended, data
 
 
 @dataclass
@@ -179,6 +132,19 @@ class _Client:
     held: bytearray = field(default_factory=bytearray)
     outbox: bytearray = field(default_factory=bytearray)
     writing: bool = False
+
+
+class LocalNode(Protocol):
+    """A node that lives in the hub's own process and thread (:meth:`CanHub.attach`):
+    frames reach it as calls, its frames go out with :meth:`CanHub.emit`."""
+
+    def on_frame(self, msg: can.Message) -> None:
+        """A frame another node sent on the channel (``msg.timestamp``: the kernel's
+        receive time, wall clock)."""
+
+    def poll(self) -> float:
+        """Timed work (called after every wake-up of the hub); seconds until it is due
+        again."""
 
 
 class CanHub:
@@ -220,7 +186,14 @@ class CanHub:
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._serving: threading.Thread | None = None
         self._closed = False
+        #: a node in this process (:meth:`attach`) and its channel
+        self._node: LocalNode | None = None
+        self._node_channel = ""
+        #: clients the node's frames were queued for, to be flushed
+        self._node_touched: set[_Client] = set()
+        self._emitted: list[can.Message] = []     # from other threads, for the hub's thread
 
     # ------------------------------------------------------------- lifecycle
     @property
@@ -268,6 +241,62 @@ class CanHub:
             self._injected.append((channel, int(error_class)))
         self._wake()
 
+    def attach(self, node: LocalNode, channel: str = "can0") -> None:
+        """Put ``node`` on ``channel`` inside this process: it hears every frame a client
+        sends there, in the hub's thread, as soon as the hub has read it (no second
+        process to wake: the pucks of a real WAM sit on the bus, not behind a relay),
+        and its :meth:`emit` frames reach every client. One node per hub."""
+        if self._node is not None:
+            raise RuntimeError("the hub already has a node in its process")
+        if not CHANNEL_NAME.match(channel):
+            raise ValueError(f"not a channel name: {channel!r}")
+        self._node, self._node_channel = node, channel
+        self._wake()
+
+    def emit(self, msg: can.Message) -> None:
+        """The attached node puts ``msg`` on its channel (from any thread; from the hub's
+        own, the frames go out together when the node's call returns). An error frame
+        reaches every client as ``< error >``."""
+        if threading.current_thread() is not self._serving:
+            with self._lock:
+                self._emitted.append(msg)
+            self._wake()
+            return
+        if msg.is_error_frame:
+            message = format_error(msg.arbitration_id, time.time())
+        else:
+            message = format_frame(msg.arbitration_id, msg.is_extended_id, bytes(msg.data), time.time())
+        for client in self._clients.values():
+            if client.channel == self._node_channel and client.raw:
+                self._deliver(client, message)
+                self._node_touched.add(client)
+
+    def _to_node(self, can_id: int, extended: bool, data: bytes, now: float) -> None:
+        node = self._node
+        if node is not None:
+            node.on_frame(can.Message(timestamp=now, arbitration_id=can_id, is_extended_id=extended,
+                                      data=data, is_rx=True, channel=self._node_channel))
+
+    def _poll_node(self) -> float | None:
+        """The node's timed work, then its frames out; seconds until it is due again."""
+        node = self._node
+        if node is None:
+            return None
+        with self._lock:
+            emitted, self._emitted = self._emitted, []
+        for msg in emitted:
+            self.emit(msg)
+        due = node.poll()
+        self.flush_node()
+        return due
+
+    def flush_node(self) -> None:
+        """Write the frames the node queued, now (the node is waiting on nothing else)."""
+        touched, self._node_touched = self._node_touched, set()
+        for client in touched:
+            if client.sock in self._clients:
+                self._flush(client)
+
     def clients(self) -> list[dict[str, object]]:
         """Who is connected: peer address, channel, joined."""
         return [{"peer": c.peer, "channel": c.channel, "joined": c.joined}
@@ -283,8 +312,13 @@ class CanHub:
     def serve_forever(self) -> None:
         """Relay frames until :meth:`close` (or KeyboardInterrupt in the caller)."""
         selector = self._selector
+        self._serving = threading.current_thread()
+        node_due = self._poll_node()
         while not self._stop.is_set():
-            events = selector.select(timeout=self._select_timeout())
+            timeout = self._select_timeout()
+            if node_due is not None:
+                timeout = node_due if timeout is None else min(timeout, node_due)
+            events = selector.select(timeout=timeout)
             for key, mask in events:
                 if key.data is None:
                     self._accept()
@@ -297,6 +331,7 @@ class CanHub:
                     if mask & selectors.EVENT_WRITE and client.sock in self._clients:
                         self._flush(client)
             self._join_due(time.monotonic())
+            node_due = self._poll_node()
 
     def _select_timeout(self) -> float | None:
         pending = [c.join_deadline for c in self._clients.values() if c.raw and not c.joined]
@@ -390,6 +425,7 @@ class CanHub:
         for other in touched:
             if other.sock in self._clients:
                 self._flush(other)
+        self.flush_node()
 
     def _command(self, client: _Client, tokens: list[str], now: float, touched: set[_Client]) -> None:
         verb = tokens[0] if tokens else ""
@@ -410,6 +446,8 @@ class CanHub:
                         touched.add(other)
                     else:
                         self.stats.dropped_not_raw += 1
+            if client.channel == self._node_channel:
+                self._to_node(can_id, extended, data, now)
         elif verb == "open" and client.channel is None and len(tokens) == 2 \
                 and CHANNEL_NAME.match(tokens[1]):
             client.channel = tokens[1]
@@ -507,83 +545,3 @@ def _quickack(sock: socket.socket) -> None:
             sock.setsockopt(socket.IPPROTO_TCP, quickack, 1)
         except OSError:
             pass
-
-
-# ----------------------------------------------------------------------------- probing
-class Server(enum.Enum):
-    """What listens at a socketcand address (:func:`probe`)."""
-
-    #: This module's hub: a software bus, no CAN hardware behind it.
-    HUB = "wamctl hub"
-    #: A socketcand server that is not the hub: it may bridge a real bus.
-    SOCKETCAND = "socketcand"
-    #: Something answers, but not with socketcand's greeting.
-    OTHER = "not a socketcand server"
-    #: Nothing listens (connection refused).
-    REFUSED = "nothing listening"
-    #: Connected, but no greeting in time.
-    SILENT = "no greeting"
-
-
-def is_loopback_host(host: str) -> bool:
-    """``host`` names this machine only (127.0.0.0/8, ::1, ``localhost``)."""
-    if host == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
-
-
-def probe(host: str, port: int, timeout: float = PROBE_TIMEOUT) -> Server:
-    """Connect to ``host:port`` (loopback only), read the greeting, ask :data:`HUB_COMMAND`.
-
-    Opens no channel: the server's bus never sees this connection.
-
-    Raises
-    ------
-    ValueError
-        ``host`` is not a loopback address (this module never talks beyond the machine).
-    """
-    if not is_loopback_host(host):
-        raise ValueError(f"the hub probe talks to loopback addresses only, not {host!r}")
-    try:
-        sock = socket.create_connection((host, int(port)), timeout=timeout)
-    except ConnectionRefusedError:
-        return Server.REFUSED
-    except TimeoutError:
-        return Server.SILENT
-    except OSError:
-        return Server.REFUSED
-    with sock:
-        deadline = time.monotonic() + timeout
-        greeting = _read_message(sock, deadline)
-        if greeting is None:
-            return Server.SILENT
-        if greeting.split() != ["<", "hi", ">"]:
-            return Server.OTHER
-        try:
-            sock.sendall(f"< {HUB_COMMAND} >".encode("ascii"))
-        except OSError:
-            return Server.SOCKETCAND
-        answer = _read_message(sock, deadline)
-        words = answer.split() if answer else []
-        return Server.HUB if words[:2] == ["<", HUB_COMMAND] else Server.SOCKETCAND
-
-
-def _read_message(sock: socket.socket, deadline: float) -> str | None:
-    """One ``< ... >`` message, or None at the deadline, on EOF or an error."""
-    data = b""
-    while b">" not in data:
-        remaining = deadline - time.monotonic()
-        if remaining <= 0 or len(data) > MAX_COMMAND:
-            return None
-        sock.settimeout(remaining)
-        try:
-            chunk = sock.recv(RECV_SIZE)
-        except OSError:
-            return None
-        if not chunk:
-            return None
-        data += chunk
-    return data[: data.index(b">") + 1].decode("ascii", "replace")

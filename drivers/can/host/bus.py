@@ -13,7 +13,7 @@ Every python-can bus this project opens - the backend's, the emulator's,
 3. for an *emulated* WAM, refuses a bus that may have a real arm on it -
    anything but python-can's in-process ``virtual`` interface, a software
    SocketCAN interface (``vcan``: no device behind it in sysfs) and
-   ``wamctl hub`` (it says so when asked, :func:`wamctl.drivers.can.hub.probe`)
+   ``wamctl hub`` (it says so when asked, :func:`wamctl.drivers.can.hub_wire.probe`)
    - unless the caller states that no arm is on that bus;
 4. checks that a socketcand server listens before python-can tries (python-can
    retries for 10 s, logging every attempt), and rate-limits python-can's
@@ -44,7 +44,7 @@ import can
 
 from wamctl.errors import BackendError, ConfigError
 
-from .. import hub
+from .. import hub_wire
 from .options import BusOptions
 
 #: python-can interfaces that carry frames over the machine's network rather
@@ -206,7 +206,7 @@ def _refuse_network(config: Mapping[str, Any]) -> None:
             source="--interface", value=interface)
     if interface == "socketcand":
         host = config.get("host")
-        if host is not None and not hub.is_loopback_host(str(host)):
+        if host is not None and not hub_wire.is_loopback_host(str(host)):
             raise ConfigError(
                 f"a socketcand server at {host} is beyond this machine, and CAN frames would "
                 f"cross the network; use wamctl hub on 127.0.0.1, or set {ALLOW_NETWORK_ENV}=1 "
@@ -224,12 +224,12 @@ def _socketcand_address(config: Mapping[str, Any]) -> tuple[str, int]:
     return str(host), int(port)
 
 
-def software_bus(config: Mapping[str, Any], server: hub.Server | None = None) -> str | None:
+def software_bus(config: Mapping[str, Any], server: hub_wire.Server | None = None) -> str | None:
     """Why the configured bus certainly has no CAN hardware on it (None: it may have).
 
     python-can's ``virtual`` interface (in-process); a SocketCAN interface with
     no device behind it (``vcan``, ``vxcan``); a socketcand server that answers
-    as ``wamctl hub`` (``server``: what :func:`wamctl.drivers.can.hub.probe` found, if known).
+    as ``wamctl hub`` (``server``: what :func:`wamctl.drivers.can.hub_wire.probe` found, if known).
     """
     interface, channel = config.get("interface"), config.get("channel")
     if interface == "virtual":
@@ -240,9 +240,9 @@ def software_bus(config: Mapping[str, Any], server: hub.Server | None = None) ->
             return f"{channel} is a software CAN interface (no device behind it)"
     if interface == "socketcand" and config.get("host") is not None and config.get("port") is not None:
         host, port = _socketcand_address(config)
-        if server is None and hub.is_loopback_host(host):
-            server = hub.probe(host, port)
-        if server is hub.Server.HUB:
+        if server is None and hub_wire.is_loopback_host(host):
+            server = hub_wire.probe(host, port)
+        if server is hub_wire.Server.HUB:
             return f"{host}:{port} is wamctl hub"
     return None
 
@@ -274,9 +274,9 @@ def open_bus(options: BusOptions, *, emulator: bool = False, no_arm_on_bus: bool
     if interface == "socketcand":
         host, port = _socketcand_address(config)
         _rate_limit_socketcand_log()
-        if hub.is_loopback_host(host):
-            server = hub.probe(host, port)
-            if server in (hub.Server.REFUSED, hub.Server.SILENT, hub.Server.OTHER):
+        if hub_wire.is_loopback_host(host):
+            server = hub_wire.probe(host, port)
+            if server in (hub_wire.Server.REFUSED, hub_wire.Server.SILENT, hub_wire.Server.OTHER):
                 raise ConfigError(f"{server.value} at {host}:{port}: {_HINTS['socketcand']}",
                                   source=CAN_CONFIG_VARIABLE, field="port", value=port)
     # a SocketCAN channel that does not exist has nothing on it: opening it says so
