@@ -475,18 +475,17 @@ SLOW_EMULATOR = ["--reply-timeout", "0.0019", "--max-missed", "7"]
 def test_status_and_move_drive_the_emulator_in_its_own_process_with_backend_can(capsys):
     """``wamctl status`` and ``wamctl move`` with ``--backend can`` against the virtual WAM
     in a real-time process of its own (:class:`EmulatorProcess`) over a bus that crosses
-    processes (vcan0, else ``wamctl hub``): the move's loop runs in its own real-time
+    processes (vcan0, else the bus the emulator serves): the move's loop runs in its own real-time
     child, as the commands build it from their options. Functional, at 500 Hz on the
     host's wall clock: an attempt is run again only when the command says the host
     probe saw the stall that stopped it (``cause: host``), never blindly."""
     from wamctl.cli import main
-    from wamctl.drivers.can.emulator.process import EmulatorProcess, shared_bus
+    from wamctl.drivers.can.emulator.process import emulator_on_a_shared_bus
 
     # torque pacing: the emulator simulates when a cycle's torques arrive, after it has
     # answered; with clock pacing it simulates at every frame and, across the Python hub on a
-    # 2-core VM, answers past a 1.4 ms deadline (the README's measured limit of this host)
-    with shared_bus() as bus, EmulatorProcess(bus, pose="home", activate=True, auto_activate=0.3,
-                                              pacing="torque") as wam:
+    # 2-core VM, answered past a 1.4 ms deadline (the README's measured limit of this host)
+    with emulator_on_a_shared_bus(pose="home", activate=True, auto_activate=0.3, pacing="torque") as (bus, wam):
         can_args = ["--backend", "can", "-i", bus["interface"], "-c", bus["channel"], *SLOW_EMULATOR]
         assert main(["status", *can_args, "--json"]) == 0
         capsys.readouterr()

@@ -197,13 +197,13 @@ def test_wamctl_teach_over_the_bus_against_the_emulator_then_learn_from_it(tmp_p
     frame, made the replies late. Run again only when the command says the host probe saw
     the stall that stopped it (`cause: host`)."""
     from wamctl.cli import main
-    from wamctl.drivers.can.emulator.process import EmulatorProcess, shared_bus
+    from wamctl.drivers.can.emulator.process import emulator_on_a_shared_bus
     from wamctl.store import Demonstration
 
     out = tmp_path / "can-demo.npz"
-    with shared_bus() as bus, EmulatorProcess(bus, pacing="torque", pose="start", activate_when_asked=True,
-                                              auto_activate=0.3, scene="wamctl.tasks.ballcup.scene:build_spec",
-                                              hand="wamctl.tasks.ballcup.teach:VirtualHand"):
+    with emulator_on_a_shared_bus(pacing="torque", pose="start", activate_when_asked=True, auto_activate=0.3,
+                                  scene="wamctl.tasks.ballcup.scene:build_spec",
+                                  hand="wamctl.tasks.ballcup.teach:VirtualHand") as (bus, _):
         for _ in range(3):
             code = main(["teach", "--backend", "can", "-i", bus["interface"], "-c", bus["channel"],
                          "--reply-timeout", "0.0019", "--max-missed", "7", "--seconds", "6", "--out", str(out)])

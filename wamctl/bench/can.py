@@ -22,8 +22,9 @@ With ``--emulator process`` the ends are processes, as the host and the
 pucks are on the real arm: the virtual WAM runs in a real-time process of its
 own (clock pacing: the emulated arm moves on the wall clock, every frame
 simulated at its bus timestamp; ``wamctl.drivers.can.emulator.process``), on a
-bus that crosses processes (``vcan0`` where the kernel has it, else ``wamctl
-hub``), and the CAN backend with the loop runs in the real-time child of the
+bus that crosses processes (``vcan0`` where the kernel has it, else the bus
+the emulator serves itself, ``wamctl emulate --serve``, or with ``--bus-server
+hub`` a ``wamctl hub`` process), and the CAN backend with the loop runs in the real-time child of the
 session every wall-clock command uses (:mod:`wamctl.rtsession`); ``-i``/``-c``
 do not apply. Either way the independent host probe (:mod:`wamctl.probe`,
 cyclictest where installed) covers the same window, one priority above the
@@ -93,7 +94,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--emulator", choices=("thread", "process"), default="thread",
                         help="thread (default): both ends in this process; process: the virtual WAM in "
                              "its own real-time process and the loop in the session's, over vcan0 or "
-                             "wamctl hub")
+                             "a bus that crosses processes (--bus-server)")
+    parser.add_argument("--bus-server", choices=("emulator", "hub"), default="emulator",
+                        help="with --emulator process where the kernel has no vcan0: who serves the bus "
+                             "between the processes: the emulator itself (default; wamctl emulate "
+                             "--serve: the pucks one hop from the host, as on a real bus) or a wamctl "
+                             "hub process (three processes: every cycle crosses the relay twice)")
     parser.add_argument("--probe", choices=("auto", "cyclictest", "python", "none"), default="auto",
                         help="the host probe beside the measurement (default auto: cyclictest where installed)")
     parser.set_defaults(func=run)
@@ -262,8 +268,10 @@ def _process_mode(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     options: dict[str, Any] = {k: v for k, v in (("max_missed", args.max_missed),
                                                  ("reply_timeout", args.reply_timeout)) if v is not None}
-    with process.shared_bus() as bus, \
-            process.EmulatorProcess(bus, period=args.period, activate=True, auto_activate=0.0) as wam:
+    with process.emulator_on_a_shared_bus(via=args.bus_server, period=args.period, activate=True,
+                                          auto_activate=0.0) as (bus, wam):
+        via = ("vcan0" if bus["interface"] == "socketcan" else
+               "the bus the emulator serves (one hop)" if wam.bus else "a wamctl hub process (two hops)")
         backend = {**bus, "period": args.period, "zeroing": "home", "safety_poll_ticks": args.safety_poll_ticks,
                    "wake_time": 0.05, "query_timeout": 0.2, **options}
         spec = SessionSpec("can", backend, f"{__name__}:make_cycle_runner",
@@ -272,14 +280,14 @@ def _process_mode(args: argparse.Namespace) -> int:
         console.print(f"[bold]bench can[/]: {args.seconds:g} s at {1 / args.period:.0f} Hz, the virtual WAM "
                       f"in its own process (FIFO {wam.ready['realtime']['priority']}: "
                       f"{'granted' if wam.ready['realtime']['sched_fifo'] else 'refused'}) over "
-                      f"{bus['interface']}/{bus['channel']}, the loop in the session's child")
+                      f"{via}, the loop in the session's child")
         with RealtimeRunner(spec, notify=lambda text: console.print(f"wamctl: {text}", markup=False)) as runner:
             with console.status("measuring"):
                 measured = runner.call("measure")
             grant = runner.ready.get("realtime", {})
         emulator = wam.snapshot()["stats"]
     info = measured.info
-    report: dict[str, Any] = {"bench": "can", "emulator": "process", "interface": bus["interface"],
+    report: dict[str, Any] = {"bench": "can", "emulator": "process", "interface": bus["interface"], "bus": via,
                               "period_s": args.period, **{k: v for k, v in info.items() if k != "host_probe"}}
     probe = info.get("host_probe")
     report["host_probe"] = None if probe is None else {k: probe[k] for k in ("late_events", "p99_us", "max_us")}

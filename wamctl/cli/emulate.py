@@ -28,6 +28,13 @@ The emulator says what happens on stderr, one line each: pendant keys, faults
 injected, activations, falls to Shift-idle, requests the safety firmware
 ignores, wake-ups and resets, the host defining the position.
 
+Without ``vcan0`` the emulator can be the bus itself: ``--serve [PORT]`` serves
+``wamctl hub``'s protocol on 127.0.0.1 with the pucks inside it
+(:mod:`wamctl.drivers.can.emulator.on_hub`) and prints the ``CAN_CONFIG`` line a
+host exports; a host's GET P then wakes one process, not a relay and then the
+pucks. It asks for SCHED_FIFO just below the host loop's and locked memory
+(``--no-rt`` not to), as the pucks of a real arm never wait for a CPU.
+
 It answers as a WAM only on a bus that cannot have a real arm on it: python-can's
 ``virtual`` interface, a software SocketCAN interface (``vcan0``) or ``wamctl
 hub``. On any other bus (``can0``, a PCAN adapter, a socketcand daemon) it
@@ -69,8 +76,12 @@ from typing import Any
 
 from ..errors import ConfigError
 from . import StderrHandler
-from .common import add_can_arguments, non_negative_float, period_seconds, positive_float
+from .common import add_can_arguments, non_negative_float, number_in, period_seconds, positive_float
 from .reality_options import add_reality_arguments, reality_options
+
+#: ``--serve``'s port when none is given (wamctl hub's, socketcand's default).
+DEFAULT_SERVE_PORT = 29536
+
 
 #: Keys of the pendant on a terminal.
 PENDANT_KEYS = {"e": "estop", "i": "idle", "a": "activate", "s": "status", "q": "quit"}
@@ -240,6 +251,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                             "stands at the start pose they take hold of the cup and, 1 s later, move it "
                             "as the simulated teach-in's virtual hand does; they let go when the pucks "
                             "brake the arm (wamctl.drivers.sim.arm.TeachingPerson). Needs --scene ballcup")
+    group.add_argument("--serve", type=number_in(int, 0, 65535), nargs="?", const=DEFAULT_SERVE_PORT, default=None,
+                       metavar="PORT",
+                       help="be the bus: serve wamctl hub's protocol on 127.0.0.1:PORT (default "
+                            f"{DEFAULT_SERVE_PORT}) with the pucks inside, so a host reaches them in one "
+                            "hop, as on a real bus, instead of through a wamctl hub process (on our shared "
+                            "VM the cycle's median ~200 us shorter). Prints the CAN_CONFIG line hosts "
+                            "export; -i does not apply")
+    group.add_argument("--no-rt", dest="rt", action="store_false",
+                       help="do not ask for SCHED_FIFO and locked memory (default: ask, as the loop "
+                            "does; the pucks answer within the host's deadline)")
     group.add_argument("--seconds", type=positive_float, default=None,
                        help="stop after this many seconds (default: until q / Ctrl-C)")
     add_reality_arguments(parser, "reality (behind the bus; the host never reads it)")
@@ -290,8 +311,11 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
     reality = reality_options(args).get("reality")   # validated before the bus is opened
     robot = importlib.import_module("wamctl.robot")
     q0 = robot.HOME if args.pose == "home" else robot.START
-    bus = host.open_bus(host.BusOptions(interface, channel, getattr(args, "bitrate", None)),
-                        emulator=True, no_arm_on_bus=args.no_arm_on_bus)
+    if args.serve is not None:
+        bus = _serve_bus(args.serve, interface, channel)
+    else:
+        bus = host.open_bus(host.BusOptions(interface, channel, getattr(args, "bitrate", None)),
+                            emulator=True, no_arm_on_bus=args.no_arm_on_bus)
     try:
         helper = (arms.BallAssistant() if args.assistant_wait is None
                   else arms.BallAssistant(arm_still_time=args.assistant_wait))
@@ -321,6 +345,8 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
                               **config)
     session = _Session(wam, args.fault, args.seconds)
     where = getattr(bus, "channel_info", f"{interface}/{channel}")
+    if args.serve is not None:
+        where = f"the bus it serves, 127.0.0.1:{bus.hub.port} channel {where}"
     _say(f"virtual WAM on {where}: pucks 1-7 + safety puck 10, {args.pacing} pacing, scene "
          f"{args.scene or 'stand'}, {'zeroed' if args.zeroed else 'not zeroed'}, pucks "
          f"{'ready' if args.awake else 'in reset'}"
@@ -337,6 +363,8 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
     # collectable and cheap to scan.
     gc.collect()
     gc.freeze()
+    if args.rt:
+        _real_time()
     try:
         wam.start()
         if args.activate:
@@ -353,6 +381,38 @@ def _emulate(args: argparse.Namespace, emulator: Any, host: Any, arms: Any) -> i
         _say(f"the emulator stopped on an error: {wam.error!r}")
         return 1
     return 0
+
+
+def _real_time() -> None:
+    """SCHED_FIFO just below the host loop's, locked memory and a short GIL switch interval
+    (the pendant's thread shares the interpreter), as :class:`EmulatorProcess` asks: the
+    pucks of a real WAM are hardware and never wait for a CPU. Said on stderr either way."""
+    rt = importlib.import_module("wamctl.rt")
+    process = importlib.import_module("wamctl.drivers.can.emulator.process")
+    grant = rt.request_realtime(process.DEFAULT_PRIORITY, freeze_gc=False, switch_interval=rt.SWITCH_INTERVAL)
+    if grant.sched_fifo:
+        _say(f"real time: SCHED_FIFO {grant.priority}{', memory locked' if grant.mlockall else ''}")
+    else:
+        _say(f"not real time ({'; '.join(grant.errors)}): on a busy host the replies may miss the "
+             f"host's deadline (run as root, or give the user rtprio in /etc/security/limits.conf)")
+
+
+def _serve_bus(port: int, interface: str | None, channel: str | None) -> Any:
+    """``--serve``: a hub in this process with the pucks inside it; prints its CAN_CONFIG line."""
+    if interface is not None:
+        raise ConfigError("--serve makes the emulator the bus itself; -i/--interface does not apply",
+                          field="--interface", value=interface)
+    hub_module = importlib.import_module("wamctl.drivers.can.hub")
+    on_hub = importlib.import_module("wamctl.drivers.can.emulator.on_hub")
+    try:
+        hub = hub_module.CanHub(port)
+    except OSError as err:
+        raise ConfigError(f"cannot serve the bus on 127.0.0.1:{port}: {err.strerror or err}",
+                          field="--serve", value=str(port)) from err
+    bus = on_hub.HubBus(hub, channel or "can0")
+    config = {k: v for k, v in hub.python_can_config().items() if k in ("host", "port", "tcp_tune")}
+    print(f"export CAN_CONFIG='{json.dumps(config)}'", flush=True)
+    return bus
 
 
 def _reality_label(reality: dict[str, Any]) -> str:

@@ -34,7 +34,7 @@ class ArmPhysics(Protocol):
         """As :meth:`step`, for any duration ``seconds`` >= 0 (event-timed pacing)."""
 
     def positions_ahead(self, seconds: float) -> np.ndarray:
-        """q [rad], shape (7,), ``seconds`` (< a period) from now under the present
+        """q [rad], shape (7,), ``seconds`` (up to a few periods) from now under the present
         acceleration: ``q + h dq + h^2/2 ddq`` (event-timed pacing answers a GET P
         with it before simulating; the error, O(h^3), is far below a count)."""
 

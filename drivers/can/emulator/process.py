@@ -48,8 +48,13 @@ def _serve(conn: Any, settings: dict[str, Any]) -> None:
 
     bus = wam = physics = None
     try:
-        options = host.BusOptions(settings.get("interface"), settings.get("channel"), settings.get("bitrate"))
-        bus = host.open_bus(options, emulator=True)
+        if settings.get("serve"):   # the emulator is the bus (on_hub): one hop from the host
+            hub_module = importlib.import_module("wamctl.drivers.can.hub")
+            on_hub = importlib.import_module("wamctl.drivers.can.emulator.on_hub")
+            bus = on_hub.HubBus(hub_module.CanHub(0), settings.get("channel") or "can0")
+        else:
+            options = host.BusOptions(settings.get("interface"), settings.get("channel"), settings.get("bitrate"))
+            bus = host.open_bus(options, emulator=True)
         scene = settings.get("scene")
         if isinstance(scene, str) and ":" in scene:
             module, _, attr = scene.partition(":")
@@ -70,7 +75,8 @@ def _serve(conn: Any, settings: dict[str, Any]) -> None:
         wam.start()
         if settings.get("activate"):
             wam.press("activate", by="--activate")
-        conn.send(("ready", {"pid": os.getpid(), "realtime": granted}))
+        served = bus.python_can_config() if settings.get("serve") else None
+        conn.send(("ready", {"pid": os.getpid(), "realtime": granted, "bus": served}))
     except BaseException as err:  # noqa: BLE001 - every failure goes to the parent
         with contextlib.suppress(Exception):
             conn.send(("error", f"{type(err).__name__}: {err}"))
@@ -161,21 +167,32 @@ class EmulatorProcess:
     hand : str, optional
         ``"module:callable"``, the hand of a person who teaches the arm
         (``wamctl.drivers.sim.arm.Teacher``; ``wamctl emulate --hand``).
+    serve : bool
+        The emulator is the bus (``wamctl emulate --serve``, :mod:`~.on_hub`): it serves
+        the hub's protocol on a free loopback port, ``bus`` gives only the channel, and
+        :attr:`bus` is what hosts pass to python-can.
     """
 
     def __init__(self, bus: dict[str, Any], *, period: float = 0.002, pacing: str = "clock",
                  pose: str = "start", scene: str | None = None, activate: bool = False,
                  auto_activate: float | None = None, priority: int = DEFAULT_PRIORITY,
-                 assistant: bool = False, hand: str | None = None, activate_when_asked: bool = False) -> None:
+                 assistant: bool = False, hand: str | None = None, activate_when_asked: bool = False,
+                 serve: bool = False) -> None:
         self.settings = {**{k: bus.get(k) for k in ("interface", "channel", "bitrate")}, "period": float(period),
                          "pacing": pacing, "pose": pose, "scene": scene, "activate": activate,
                          "auto_activate": auto_activate, "priority": int(priority), "assistant": assistant,
-                         "hand": hand, "activate_when_asked": activate_when_asked}
+                         "hand": hand, "activate_when_asked": activate_when_asked, "serve": serve}
         self._ctx: Any = mp.get_context("spawn")
         self._proc: Any = None
         self._conn: Any = None
         self.ready: dict[str, Any] = {}
         self.error: str | None = None
+
+    @property
+    def bus(self) -> dict[str, Any] | None:
+        """With ``serve``: the python-can configuration of the bus the emulator serves
+        (``interface``, ``channel``, ``host``, ``port``, ``tcp_tune``); else None."""
+        return self.ready.get("bus")
 
     @property
     def pid(self) -> int | None:
@@ -246,6 +263,48 @@ class EmulatorProcess:
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
+
+
+@contextlib.contextmanager
+def emulator_on_a_shared_bus(*, via: str = "emulator", vcan: str = "vcan0", **settings: Any) -> Any:
+    """An :class:`EmulatorProcess` on a bus that crosses processes, for the ``with`` block.
+
+    The kernel's ``vcan`` where it exists; else the bus the emulator serves itself
+    (``via="emulator"``: :mod:`~.on_hub`, one hop from the host) or a ``wamctl hub``
+    process (``via="hub"``). ``CAN_CONFIG`` points at a software bus for the block (child
+    processes inherit it). Yields ``(bus, wam)``: ``bus`` is ``{"interface", "channel"}``
+    as a host's options name it; ``settings`` go to :class:`EmulatorProcess`.
+    """
+    if via not in ("emulator", "hub"):
+        raise ValueError(f"via must be 'emulator' or 'hub', got {via!r}")
+    from pathlib import Path
+
+    with contextlib.ExitStack() as stack:
+        if via == "emulator" and not Path(f"/sys/class/net/{vcan}").exists():
+            wam = stack.enter_context(EmulatorProcess({"channel": "can0"}, serve=True, **settings))
+            bus = stack.enter_context(config_environment(wam.bus or {}))
+        else:
+            bus = stack.enter_context(shared_bus(vcan=vcan))
+            wam = stack.enter_context(EmulatorProcess(bus, **settings))
+        yield bus, wam
+
+
+@contextlib.contextmanager
+def config_environment(bus: dict[str, Any]) -> Any:
+    """``CAN_CONFIG`` set to a socketcand server's address (``bus``'s ``host``, ``port``,
+    ``tcp_tune``) for the ``with`` block, as ``wamctl hub`` prints it; children inherit
+    it. Yields ``{"interface", "channel"}``, what the host's options name."""
+    import json
+
+    saved = os.environ.get("CAN_CONFIG")
+    os.environ["CAN_CONFIG"] = json.dumps({k: bus[k] for k in ("host", "port", "tcp_tune") if k in bus})
+    try:
+        yield {"interface": bus["interface"], "channel": bus["channel"]}
+    finally:
+        if saved is None:
+            os.environ.pop("CAN_CONFIG", None)
+        else:
+            os.environ["CAN_CONFIG"] = saved
 
 
 @contextlib.contextmanager

@@ -24,9 +24,10 @@ Two pacings:
     :data:`HOLD_TIMEOUT` without a torque frame, as a watchdog would). So a
     GET P is answered with the positions at the instant it was on the bus and
     torques act from the instant they were, however late this process gets to
-    them. A GET P is answered *before* the simulation is advanced to it (the
-    host is waiting), from the state extrapolated to the request,
-    ``q + h dq + h^2/2 ddq``; the simulation then advances exactly. Between
+    them. A GET P up to :data:`EXTRAPOLATION_LIMIT` ahead of the simulation is
+    answered *before* the simulation is advanced to it (the host is waiting),
+    from the state extrapolated to the request, ``q + h dq + h^2/2 ddq``; the
+    simulation then advances exactly. Between
     frames the physics follows the wall clock :data:`CLOCK_LAG` behind; frames
     handled later than that are counted (``late_events``).
 
@@ -69,6 +70,7 @@ from wamctl.robot import N_JOINTS
 
 from .. import protocol as p
 from ..ball_udp import BallPositionSender
+from ..stream import burst_writer
 from . import faults
 from .physics import ArmPhysics
 from .pucks import Event, Outgoing, PendantButton, PuckBoard, VirtualMotorPuck, VirtualSafetyPuck, WamConfig
@@ -82,6 +84,14 @@ HOLD_TIMEOUT = 0.05
 MAX_CATCH_UP = 0.1
 #: "clock" pacing: between frames the physics trails the wall clock by this [s].
 CLOCK_LAG = 0.004
+#: "clock" pacing: a GET P this far ahead of the simulation at most is answered from the
+#: state extrapolated to it, before simulating [s]. Between a host's cycles the physics
+#: trails the clock by CLOCK_LAG, so the first request after a pause (the start of every
+#: rollout) is 4-6 ms ahead: simulating that first (with the ball and string, ~1 ms of CPU
+#: here) made its replies miss the host's 1 ms deadline. The extrapolation's error is the
+#: third-order term, jerk h^3 / 6: at 100 rad/s^3 over 8 ms, 9e-6 rad, a quarter of a J1
+#: encoder count (the acceleration is re-evaluated whenever the torques change).
+EXTRAPOLATION_LIMIT = 0.008
 #: "clock" pacing: a frame this soon after the last simulated instant is handled
 #: there [s] (the second torque frame, the safety poll right after a GET P): it
 #: saves a physics step per frame and moves an event by at most this much.
@@ -96,13 +106,39 @@ ASKED_READS = 3
 HISTORY = 1000
 
 
+class _HubNode:
+    """A :class:`VirtualWam` as the node inside the hub it serves
+    (:class:`wamctl.drivers.can.hub.LocalNode`)."""
+
+    def __init__(self, wam: VirtualWam) -> None:
+        self.wam = wam
+
+    def on_frame(self, msg: can.Message) -> None:
+        if self.wam.error is None:
+            try:
+                self.wam.poll(msg)
+            except Exception as err:   # noqa: BLE001 - reported through .error, the pucks fall silent
+                self.wam.failed(err)
+
+    def poll(self) -> float:
+        if self.wam.error is not None:
+            return 0.05
+        try:
+            return self.wam.poll(None)
+        except Exception as err:   # noqa: BLE001
+            self.wam.failed(err)
+            return 0.05
+
+
 class VirtualWam:
     """Seven motor pucks and a safety puck on ``bus``, driven by ``physics``.
 
     Parameters
     ----------
     bus : can.BusABC
-        The emulator's own bus object (on the same channel as the host's).
+        The emulator's own bus object (on the same channel as the host's), or a
+        :class:`~.on_hub.HubBus`: the emulator is then the bus, and the hub's
+        thread is the one that answers (:meth:`start`).
     physics : ArmPhysics
         :class:`wamctl.drivers.sim.arm.MujocoArm` or :class:`~.physics.HeldArm`.
     pacing : {"torque", "clock"}
@@ -153,6 +189,7 @@ class VirtualWam:
         #: "clock" pacing: wall time (time.time(), the bus timestamps' clock) simulated up to
         self._t_sim = 0.0
         self._ball = BallPositionSender(ball_udp) if physics.ball_position() is not None else None
+        self._burst = burst_writer(bus)
         self._garbage_rng = np.random.default_rng(0)
         self.error: BaseException | None = None
         #: the last :data:`HISTORY` events, each with its time (``Event.t``, monotonic)
@@ -174,16 +211,24 @@ class VirtualWam:
 
     # -- lifecycle ---------------------------------------------------------------------
     def start(self) -> VirtualWam:
-        """Answer on the bus from a background thread."""
+        """Answer on the bus from a background thread. On a :class:`~.on_hub.HubBus`
+        the thread is the hub's: the pucks answer in the thread that reads the frames."""
         if self._thread is None:
             self._stop.clear()
             self._t_sim = time.time()
-            self._thread = threading.Thread(target=self._run, name="virtual-wam", daemon=True)
+            hub = getattr(self.bus, "hub", None)
+            if hub is not None:
+                hub.attach(_HubNode(self), self.bus.channel_info)
+            target = self._run if hub is None else hub.serve_forever
+            self._thread = threading.Thread(target=target, name="virtual-wam", daemon=True)
             self._thread.start()
         return self
 
     def stop(self) -> None:
         self._stop.set()
+        hub = getattr(self.bus, "hub", None)
+        if hub is not None:
+            hub.close()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
@@ -200,19 +245,28 @@ class VirtualWam:
     def _run(self) -> None:
         try:
             while not self._stop.is_set():
-                msg = self.bus.recv(timeout=self._next_timeout())
-                with self._lock:
-                    if msg is not None:
-                        self.receive(msg)
-                    self._send_due()
-                    now = time.time()
-                    if self.pacing == "clock" and now - CLOCK_LAG - self._t_sim >= self.physics.period \
-                            and self._advance_to(now - CLOCK_LAG):
-                        self._publish_ball()
-                    self._operator()
+                self.poll(self.bus.recv(timeout=self._next_timeout()))
         except Exception as err:   # noqa: BLE001 - reported through .error, the thread ends
-            self.error = err
-            log.error("the emulator stopped: %r", err)
+            self.failed(err)
+
+    def poll(self, msg: can.Message | None = None) -> float:
+        """Handle ``msg`` (if any) and whatever is due (delayed replies, the clock's
+        physics, the operator); seconds until something is due again."""
+        with self._lock:
+            if msg is not None:
+                self.receive(msg)
+            self._send_due()
+            now = time.time()
+            if self.pacing == "clock" and now - CLOCK_LAG - self._t_sim >= self.physics.period \
+                    and self._advance_to(now - CLOCK_LAG):
+                self._publish_ball()
+            self._operator()
+        return self._next_timeout()
+
+    def failed(self, err: BaseException) -> None:
+        """The emulator stopped on ``err``: it answers no more (as a crashed puck board)."""
+        self.error = err
+        log.error("the emulator stopped: %r", err)
 
     def _next_timeout(self) -> float:
         now = time.monotonic()
@@ -326,7 +380,7 @@ class VirtualWam:
                 self.handle(msg)
                 return
             t = self._event_time(msg)
-            if self.board.is_position_request(msg) and 0.0 < t - self._t_sim < self.physics.period:
+            if self.board.is_position_request(msg) and 0.0 < t - self._t_sim < EXTRAPOLATION_LIMIT:
                 # the replies first, from the state extrapolated to t (the host waits
                 # for them); the simulation to t after, off the critical path
                 self._ahead = t - self._t_sim
@@ -334,6 +388,9 @@ class VirtualWam:
                     self.handle(msg)
                 finally:
                     self._ahead = 0.0
+                push = getattr(self.bus, "push", None)
+                if push is not None:     # a bus that batches writes: the replies out now
+                    push()
                 advanced = self._advance_to(t)
             else:
                 advanced = self._advance_to(t)
@@ -375,16 +432,13 @@ class VirtualWam:
 
     def _send_burst(self, messages: list[can.Message]) -> bool:
         """The pucks' replies to one request in one write, where the bus is a socketcand
-        stream (seven pucks answer a GET P within microseconds of each other on a real
-        bus; seven TCP writes, each woken through a hub, take hundreds). False: send one
-        by one."""
-        tcp_send = getattr(self.bus, "_tcp_send", None)   # python-can's SocketCanDaemonBus
-        if not callable(tcp_send):
+        stream (:mod:`wamctl.drivers.can.stream`: seven pucks answer a GET P within
+        microseconds of each other on a real bus; seven TCP writes, each waking the
+        other end, take hundreds). False: send one by one."""
+        if self._burst is None:
             return False
-        from can.interfaces.socketcand.socketcand import convert_can_message_to_ascii_message
-
         try:
-            tcp_send("".join(convert_can_message_to_ascii_message(m) for m in messages))
+            self._burst(messages)
         except (can.CanError, OSError):
             self.stats.send_failures += len(messages)
             return True

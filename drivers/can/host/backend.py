@@ -430,11 +430,14 @@ class CanBackend(Backend):
         else:
             units.fill(0.0)
         slots = self._slots
+        frames = []
         for frame in setup.torque_frames:
             slots[:] = (0, 0, 0, 0)
             for j, s in zip(frame.joints, frame.slots):
                 slots[s] = int(units[j])
-            link.send(frame.can_id, p.pack_torques(slots, setup.t_prop))
+            frames.append(can.Message(arbitration_id=frame.can_id, data=p.pack_torques(slots, setup.t_prop),
+                                      is_extended_id=False))
+        link.send_messages(frames)     # both in one write where the bus is a stream
         if self._fail_if_tripped():
             return Status.ERROR
         return Status.OK

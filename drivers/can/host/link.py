@@ -12,7 +12,7 @@ from __future__ import annotations
 import errno
 import functools
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -22,6 +22,7 @@ from wamctl.backend import BackendFault
 from wamctl.errors import CommunicationError
 
 from .. import protocol as p
+from ..stream import burst_writer
 
 #: Most frames taken from the receive queue without waiting, per drain or after
 #: a deadline: a full 1 Mbit/s bus carries ~15 frames per 2 ms tick, so this
@@ -136,6 +137,7 @@ class PuckLink:
         #: the safety puck's MODE property, once known; its replies go to :attr:`on_safety_mode`
         self.safety_mode_prop: int | None = None
         self.on_safety_mode: Callable[[p.SafetyMode], None] = lambda mode: None
+        self._burst = burst_writer(bus)
 
     def where(self) -> str:
         info = getattr(self.bus, "channel_info", None)
@@ -154,6 +156,20 @@ class PuckLink:
             self.latch.trip(*classify_bus_failure("send", err, self.where()))
             return False
         self.stats.frames_sent += 1
+        return True
+
+    def send_messages(self, messages: Sequence[can.Message]) -> bool:
+        """Send frames back to back (one write where the bus is a socketcand stream,
+        :mod:`wamctl.drivers.can.stream`); on failure trip a fault (never raises)."""
+        if self._burst is None or len(messages) < 2:
+            return all(self.send_message(m) for m in messages)
+        try:
+            self._burst(messages)
+        except (can.CanError, OSError) as err:
+            self.stats.send_failures += len(messages)
+            self.latch.trip(*classify_bus_failure("send", err, self.where()))
+            return False
+        self.stats.frames_sent += len(messages)
         return True
 
     def send_quietly(self, can_id: int, data: bytes) -> None:
