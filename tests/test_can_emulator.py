@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 
 from wamctl.backend import Status
 from wamctl.cli import emulate as emulate_cli
+from wamctl.cli import pendant as pendant_cli
 from wamctl.cli.emulate import resolve_scene
 from wamctl.drivers.can import CanBackend, HeldArm, MujocoArm, VirtualWam, ball_udp
 from wamctl.drivers.can import protocol as p
@@ -317,13 +318,13 @@ def test_software_cannot_promote_the_safety_mode():
 
 # -- the emulate command --------------------------------------------------------------------
 def test_parse_fault_specs():
-    assert emulate_cli.parse_fault("silent:3@2.5") == emulate_cli.FaultSpec("silent", 3, None, 2.5)
-    assert emulate_cli.parse_fault("late:2:4") == emulate_cli.FaultSpec("late", 2, 0.004, 0.0)
-    assert emulate_cli.parse_fault("estop").kind == "estop"
+    assert pendant_cli.parse_fault("silent:3@2.5") == pendant_cli.FaultSpec("silent", 3, None, 2.5)
+    assert pendant_cli.parse_fault("late:2:4") == pendant_cli.FaultSpec("late", 2, 0.004, 0.0)
+    assert pendant_cli.parse_fault("estop").kind == "estop"
     for bad, match in [("late:10:3", "1..7"), ("silent", "takes 1"), ("melt", "unknown kind"),
                        ("garbage:-1", "> 0"), ("idle@soon", "seconds")]:
         with pytest.raises(argparse.ArgumentTypeError, match=match):
-            emulate_cli.parse_fault(bad)
+            pendant_cli.parse_fault(bad)
 
 
 def test_emulate_command_serves_a_backend_and_applies_timed_faults():
