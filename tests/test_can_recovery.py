@@ -91,9 +91,35 @@ def test_the_emulator_logs_wake_ups_faults_demotions_and_activations(capsys):
     lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("wamctl emulate:")]
     wanted = ["puck(s) 1-7 woken from RESET", "the host defined the joint positions",
               "--activate: Shift+Activate - WAM active", "fault: puck 3 silent",
-              "host: Shift+Idle", "operator (0.2 s after the fall): Shift+Activate"]
+              "host: Shift+Idle", "s after the fall, the arm at rest): Shift+Activate"]
     for text in wanted:
         assert sum(text in line for line in lines) == 1, (text, lines)
+
+
+def test_the_emulated_operator_reactivates_only_an_arm_at_rest():
+    """After a fall to Shift-idle he waits ``auto_activate`` and then for the arm to stand
+    still (an idled WAM sinks): while it moves he does not press, once it rests he does."""
+    from wamctl.drivers.can import HeldArm, VirtualWam
+    from wamctl.drivers.can.emulator.virtual_wam import OPERATOR_REST_TIME
+
+    bus = can.Bus(interface="virtual", channel=f"rest-{uuid.uuid4().hex}")
+    arm = HeldArm(robot.START)
+    wam = VirtualWam(bus, arm, zeroed=True, awake=True, auto_activate=0.05).start()
+    try:
+        wam.press("activate")
+        arm.place(robot.START, velocity=np.full(robot.N_JOINTS, 0.3))    # sinking
+        wam.press("idle", by="host")
+        time.sleep(0.05 + 3 * OPERATOR_REST_TIME)
+        assert wam.safety.mode.name == "IDLE", "he pressed while the arm still moved"
+        arm.place(arm.joint_positions())                                 # on its stop
+        deadline = time.monotonic() + 2.0
+        while wam.safety.mode.name != "ACTIVE" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert wam.safety.mode.name == "ACTIVE"
+        assert wam.events("activated") or wam.stats.auto_activations == 1
+    finally:
+        wam.stop()
+        bus.shutdown()
 
 
 def test_the_idled_arm_comes_to_rest_on_a_stop_it_does_not_fall_through():

@@ -38,7 +38,11 @@ counters read 0 wherever the arm is, as incremental encoders do.
 An optional operator (``auto_activate``): when the WAM has fallen from
 Shift-activate to Shift-idle (a host's fault demotes it, or the torque limit),
 he presses Shift+Activate ``auto_activate`` seconds later, as the person at the
-pendant does between rollouts once he has looked at the arm. Never after an
+pendant does between rollouts once he has looked at the arm: not before it has
+come to rest (:data:`OPERATOR_REST_TIME`; an idled WAM sinks onto its stops, and a
+host that starts while it still falls meets it at speed: on our 2-core VM that
+turned one late reply into seven lost attempts, J2 torque rate at the first tick,
+then J2 beyond its limit after the next sag). Never after an
 E-stop: that needs a human (and the host to reopen). With ``activate_when_asked``
 he also presses it when a host waits for it (it has read the safety puck's MODE
 :data:`ASKED_READS` times while the WAM is in Shift-idle: the host polls it while
@@ -102,6 +106,10 @@ TIMESTAMP_TRUST = 1.0
 PACINGS = ("torque", "clock")
 #: Reads of the safety puck's MODE in Shift-idle that mean a host waits for Shift+Activate.
 ASKED_READS = 3
+#: The emulated operator re-activates only an arm that has been at rest this long [s]
+#: (no joint faster than OPERATOR_REST_SPEED [rad/s] on average over it).
+OPERATOR_REST_TIME = 0.2
+OPERATOR_REST_SPEED = 0.05
 #: Events the emulator keeps for :meth:`VirtualWam.events`.
 HISTORY = 1000
 
@@ -175,6 +183,9 @@ class VirtualWam:
         self._idle_reads: int | None = None   # mode_reads when the WAM was last seen active
         #: monotonic time the WAM fell from Shift-activate to Shift-idle (operator's cue)
         self._fell_idle_at: float | None = None
+        self._fell_idle_at_was = 0.0
+        #: the operator's look at the arm: (since when, the joint angles then)
+        self._rest_reference: tuple[float, np.ndarray] | None = None
         #: while a GET P is answered before the simulation reached it: how far ahead [s]
         self._ahead = 0.0
         self.board = PuckBoard(config if config is not None else WamConfig(**settings), self._positions)
@@ -276,7 +287,7 @@ class VirtualWam:
         if self.pacing == "clock":
             due.append(now + (self._t_sim + self.physics.period + CLOCK_LAG - time.time()))
         if self._fell_idle_at is not None and self.auto_activate is not None:
-            due.append(self._fell_idle_at + self.auto_activate)
+            due.append(max(self._fell_idle_at + self.auto_activate, now + 0.02))   # he keeps looking
         return max(0.0, min(due) - now)
 
     def _operator(self) -> None:
@@ -296,17 +307,33 @@ class VirtualWam:
             return
         if self.board.safety.mode is not p.SafetyMode.IDLE:
             self._fell_idle_at = None
-        elif time.monotonic() >= self._fell_idle_at + self.auto_activate:
+            return
+        now = time.monotonic()
+        if now >= self._fell_idle_at + self.auto_activate and self._arm_at_rest(now):
             self._fell_idle_at = None
             self.stats.auto_activations += 1
-            self.press(PendantButton.ACTIVATE, by=f"operator ({self.auto_activate:g} s after the fall)")
+            self.press(PendantButton.ACTIVATE, by=f"operator ({now - self._fell_idle_at_was:.1f} s after "
+                                                  f"the fall, the arm at rest)")
+
+    def _arm_at_rest(self, now: float) -> bool:
+        """The operator's look at the arm: no joint has moved faster than
+        :data:`OPERATOR_REST_SPEED` over the last :data:`OPERATOR_REST_TIME` (an idled
+        WAM sinks onto its stops; he does not re-activate an arm that is still falling,
+        and a host that starts while it falls meets it at speed)."""
+        q = self.physics.joint_positions()
+        if self._rest_reference is None or \
+                np.max(np.abs(q - self._rest_reference[1])) > OPERATOR_REST_SPEED * OPERATOR_REST_TIME:
+            self._rest_reference = (now, q.copy())
+            return False
+        return now - self._rest_reference[0] >= OPERATOR_REST_TIME
 
     def _report(self) -> None:
         """Log the board's events; the operator's cue is a fall from active to idle."""
         for event in self.board.take_events():
             self.history.append(event)
             if event.kind == "fell_idle":
-                self._fell_idle_at = time.monotonic()
+                self._fell_idle_at = self._fell_idle_at_was = time.monotonic()
+                self._rest_reference = None
             elif event.kind == "pendant" and self.board.safety.mode is p.SafetyMode.ESTOP:
                 self._fell_idle_at = None
             if event.kind in ("pendant", "activated", "fell_idle", "torque_fault"):
