@@ -147,6 +147,40 @@ def test_hardware_start_moves_to_y0_and_waits_for_a_still_ball():
             impatient.go_to_start()
 
 
+def test_a_still_ball_is_told_from_a_swinging_one_through_a_noisy_tracker():
+    """The hardware start's still-ball test: 1 mm of tracker noise on a hanging ball passes
+    (differentiated per tick it read as ~0.7 m/s and never passed); a 40 cm pendulum swinging
+    at 0.05 m/s peak does not; one at 0.01 m/s does."""
+    from wamctl.tasks.ballcup.episode import ball_is_still
+
+    rng = np.random.default_rng(3)
+    t = np.arange(0.0, 0.5, 0.002)
+    hanging = np.array([0.6, 0.0, 0.4]) + rng.normal(0.0, 1e-3, (t.size, 3))
+    assert ball_is_still(hanging, 0.02, 0.5)
+    omega = np.sqrt(9.81 / 0.4)
+    for peak, still in ((0.05, False), (0.01, True)):
+        swing = np.zeros((t.size, 3))
+        swing[:, 0] = peak / omega * np.sin(omega * t)
+        assert ball_is_still(swing, 0.02, 0.5) is still, peak
+    assert not ball_is_still(hanging[:1], 0.02, 0.5)
+    assert not ball_is_still(np.full((10, 3), np.nan), 0.02, 0.5)
+
+
+def test_the_hardware_start_begins_with_a_noisy_ball_tracker():
+    """With the lab tracker's 1 mm noise on every reading the start still finds the ball
+    still and begins (the per-tick speed test waited until its timeout)."""
+    demo = Demonstration.load(DEFAULT_DEMO)
+    dmp = DMP.from_dict(demo.dmp)
+    inner = create_backend("sim", scene=build_spec())
+    rng = np.random.default_rng(0)
+    with SimAsRobot(inner) as robot_like:
+        exact = robot_like.ball_position
+        robot_like.ball_position = lambda: exact() + rng.normal(0.0, 1e-3, 3)
+        inner.reset(robot.START)
+        info = BallCupEpisode(robot_like, dmp, settings=EpisodeSettings(settle_timeout=5.0)).go_to_start()
+        assert info["start"] == "move" and info["settle_s"] < 5.0
+
+
 def glitch(backend: Backend, when, kind: str = "late_reply") -> list[int]:
     """Make ``backend.read`` report a ``kind`` fault on the reads ``when(n)`` picks
     (n counts reads from 1); returns the reads that faulted."""

@@ -46,6 +46,7 @@ caused by all of it (its reward-to-go is the return at every step).
 """
 from __future__ import annotations
 
+import collections
 import logging
 import math
 from collections.abc import Callable
@@ -96,7 +97,8 @@ class EpisodeSettings:
     kp, kd : tuple of 7 floats or None
         Tracking gains [N m/rad], [N m s/rad] (None: SL's ``KP_SL``/``KD_SL``).
     ball_still_speed : float
-        Hardware start: the ball counts as still below this speed [m/s].
+        Hardware start: the ball counts as still below this mean speed [m/s]
+        over ``ball_still_time`` (:func:`ball_is_still`).
     ball_still_time : float
         Hardware start: ... for this long [s].
     settle_timeout : float
@@ -129,6 +131,27 @@ class EpisodeSettings:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def ball_is_still(positions: np.ndarray, speed: float, duration: float) -> bool:
+    """Whether a ball tracked at ``positions`` (n, 3) [m], evenly over ``duration`` [s],
+    hangs still: the mean positions of four consecutive quarters of the window move
+    slower than ``speed`` [m/s] from one quarter to the next.
+
+    Averaging is the point: a real tracker's noise (0.5-2 mm per sample, the ``lab``
+    reality) differentiated over one 2 ms tick reads as ~0.5 m/s of "speed", and the
+    old per-tick test never let a noisy start begin; over a quarter of the default
+    0.5 s window (62 ticks, or 12 readings of a 100 Hz tracker) 2 mm of noise moves
+    the mean by ~0.6 mm, ~0.01 m/s. A 40 cm string pendulum (period 1.27 s) swinging
+    at a peak speed v moves a quarter's mean by up to ~0.9 v x 0.125 s, so one swinging
+    faster than about 0.022 m/s is not still at the default 0.02 m/s.
+    """
+    points = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if points.shape[0] < 8 or not np.all(np.isfinite(points)):
+        return False
+    means = np.array([block.mean(axis=0) for block in np.array_split(points, 4)])
+    step = duration / 4.0
+    return float(np.max(np.linalg.norm(np.diff(means, axis=0), axis=1))) / step < speed
 
 
 class BallCupEpisode:
@@ -222,15 +245,18 @@ class BallCupEpisode:
         needed = max(1, int(round(s.ball_still_time / period)))
         limit = int(math.ceil(s.settle_timeout / period))
         state: dict[str, Any] = {"last": None, "still": 0, "q": None}   # still: ticks in a row
+        window: collections.deque[np.ndarray] = collections.deque(maxlen=needed)
 
         def watch(tick: int, joints: JointState) -> None:
             state["q"] = joints.q
             position = self.backend.ball_position()
             if position is None or not np.all(np.isfinite(position)):
-                state["still"] = 0
-            elif state["last"] is not None:
-                speed = np.linalg.norm(position - state["last"]) / period
-                state["still"] = state["still"] + 1 if speed < s.ball_still_speed else 0
+                window.clear()
+            else:
+                window.append(np.array(position, dtype=float))
+            full = len(window) == needed
+            state["still"] = needed if full and ball_is_still(np.asarray(window), s.ball_still_speed,
+                                                              s.ball_still_time) else 0
             state["last"] = None if position is None else np.array(position, dtype=float)
 
         # run in chunks so the wait can end as soon as the ball is still; the
