@@ -5,6 +5,7 @@ import logging
 
 import numpy as np
 import pytest
+from can_rig import can_rig
 
 from wamctl import robot
 from wamctl.backend import Backend, BackendFault, create_backend
@@ -387,19 +388,13 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     from the UDP stream. The loop runs on the wall clock here, so on a busy machine
     the rollout may trip a limit; then it must be reported as failed with zero reward."""
     import socket
-    import uuid
 
-    import can  # python-can: a core dependency
-
-    from wamctl.drivers.can import CanBackend, MujocoArm, VirtualWam
+    from wamctl.drivers.can import MujocoArm
     from wamctl.drivers.sim.arm import BallAssistant
 
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         address = f"127.0.0.1:{s.getsockname()[1]}"
-    channel = f"ballcup-{uuid.uuid4().hex}"
-    wam_bus = can.Bus(interface="virtual", channel=channel)
-    host_bus = can.Bus(interface="virtual", channel=channel)
     # 100 Hz, not 500: with the pucks, the string and the ball simulated by a Python
     # thread of this process a tick takes a few ms, and a loop whose ticks overrun
     # its period is stopped (wamctl.stall). The DMP is integrated at
@@ -413,22 +408,14 @@ def test_an_episode_over_can_takes_the_ball_from_udp_only():
     physics = MujocoArm(scene=build_spec(light), q0=robot.START, period=period, assistant=BallAssistant())
     # the emulated operator presses Shift+Activate after a fault (a stall of this busy host
     # in the start phase is retried, and the retry waits for the pendant)
-    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address, auto_activate=0.2).start()
-    backend = CanBackend(bus=host_bus, ball_udp=address, zeroing="home", wake_time=0.02,
-                         reply_timeout=0.05, query_timeout=0.2, probe_timeout=0.1,
-                         activate_timeout=2.0, period=period)
+    host = {"ball_udp": address, "zeroing": "home", "wake_time": 0.02, "reply_timeout": 0.05,
+            "query_timeout": 0.2, "probe_timeout": 0.1, "activate_timeout": 2.0, "period": period}
     dmp = DMP.from_dict({**Demonstration.load(DEFAULT_DEMO).dmp, "dt": period})
-    try:
+    with can_rig(physics, wam={"ball_udp": address, "auto_activate": 0.2}, host=host) as (wam, backend):
         backend.open()
         wam.press("activate")
         result = BallCupEpisode(backend, dmp, light, EpisodeSettings(attempts=6),
                                 notify=lambda _: None).run_episode(dmp.get_params())
-    finally:
-        backend.close()
-        wam.stop()
-        physics.close()
-        wam_bus.shutdown()
-        host_bus.shutdown()
     assert result.info["start"] == "move" and result.info["settle_s"] >= 0.5
     ball = result.arrays["ball"]
     assert np.isfinite(ball).all(axis=1).mean() > 0.95   # a position (almost) every tick

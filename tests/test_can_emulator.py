@@ -15,6 +15,7 @@ import can
 import mujoco
 import numpy as np
 import pytest
+from can_rig import can_rig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -442,11 +443,8 @@ def ball_scene() -> mujoco.MjSpec:
 
 def test_the_virtual_wam_publishes_the_simulated_ball_to_the_backend():
     address = f"127.0.0.1:{free_udp_port()}"
-    wam_bus, host_bus = virtual_pair()
     physics = MujocoArm(scene=ball_scene(), q0=START)
-    wam = VirtualWam(wam_bus, physics, zeroed=True, awake=True, ball_udp=address).start()
-    backend = CanBackend(bus=host_bus, ball_udp=address, **OPTIONS)
-    try:
+    with can_rig(physics, wam={"ball_udp": address}, host={"ball_udp": address, **OPTIONS}) as (wam, backend):
         backend.open()
         assert backend.ball_position() is None            # nothing simulated yet
         for _ in range(50):                               # the ball falls for 0.1 s
@@ -457,12 +455,6 @@ def test_the_virtual_wam_publishes_the_simulated_ball_to_the_backend():
         received = backend.ball_position()
         np.testing.assert_allclose(received, physics.ball_position(), atol=1e-12)
         assert received[2] < 0.5 - 0.5 * 9.81 * 0.09 ** 2   # it fell
-    finally:
-        backend.close()
-        wam.stop()
-        physics.close()
-        wam_bus.shutdown()
-        host_bus.shutdown()
 
 
 # -- the CLI commands on --backend can ----------------------------------------------------------

@@ -7,12 +7,12 @@ import subprocess
 import sys
 import uuid
 
-import can
 import numpy as np
 import pytest
+from can_rig import can_rig
 
 from wamctl.backend import Status
-from wamctl.drivers.can import CanBackend, MujocoArm, VirtualWam
+from wamctl.drivers.can import MujocoArm
 from wamctl.drivers.sim import MujocoBackend
 from wamctl.drivers.sim.reality import draw, load_reality
 from wamctl.drivers.sim.reality.io import RealityIO
@@ -47,13 +47,8 @@ def _over_can(reality) -> tuple[np.ndarray, dict, list]:
     """The PD law at 500 Hz through CAN against the virtual WAM (torque pacing) playing
     ``reality``: joint trajectory (TICKS, 7), the host's describe(), the pucks' events."""
     dynamics = ArmDynamics()
-    channel = f"bus-{uuid.uuid4().hex}"
-    wam_bus, host_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
-    physics = MujocoArm(q0=START, reality=reality)
-    wam = VirtualWam(wam_bus, physics, pacing="torque", zeroed=True, awake=True).start()
-    backend = CanBackend(bus=host_bus, **OPTIONS)
     q = np.empty((TICKS, 7))
-    try:
+    with can_rig(MujocoArm(q0=START, reality=reality), wam={"pacing": "torque"}, host=OPTIONS) as (wam, backend):
         backend.open()
         wam.press("activate")
         backend.activate()
@@ -62,12 +57,6 @@ def _over_can(reality) -> tuple[np.ndarray, dict, list]:
             q[k] = backend.read().q
         described = backend.describe()
         assert wam.stats.physics_error is None
-    finally:
-        backend.close()
-        wam.stop()
-        physics.close()
-        wam_bus.shutdown()
-        host_bus.shutdown()
     return q, described, wam.events()
 
 
@@ -234,14 +223,10 @@ def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lo
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         address = f"127.0.0.1:{s.getsockname()[1]}"
-    channel = f"bus-{uuid.uuid4().hex}"
-    wam_bus, host_bus = can.Bus(interface="virtual", channel=channel), can.Bus(interface="virtual", channel=channel)
     physics = MujocoArm(scene=build_spec(light), q0=robot.START, period=period, reality=reality)
-    wam = VirtualWam(wam_bus, physics, pacing="clock", zeroed=True, awake=True, ball_udp=address,
-                     auto_activate=0.2).start()
-    backend = CanBackend(bus=host_bus, ball_udp=address, period=period, **OPTIONS)
     lost: list[str] = []
-    try:
+    with can_rig(physics, wam={"pacing": "clock", "ball_udp": address, "auto_activate": 0.2},
+                 host={"ball_udp": address, "period": period, **OPTIONS}) as (wam, backend):
         backend.open()
         wam.press("activate")
         try:
@@ -254,12 +239,6 @@ def test_one_reality_gives_the_same_episode_over_can_on_the_wall_clock_and_in_lo
                             f"{lost[:1]}): {err}")
             raise
         described = backend.describe()
-    finally:
-        backend.close()
-        wam.stop()
-        physics.close()
-        wam_bus.shutdown()
-        host_bus.shutdown()
     if over_can.failed and "overrun" in over_can.info["fault"]["message"]:
         pytest.skip(f"the host stalled in the movement: {over_can.info['fault']['message']}")
     assert not over_can.failed, over_can.info["fault"]

@@ -1,0 +1,41 @@
+"""The CAN test rig: a virtual WAM and the CAN backend on a fresh in-process bus.
+
+Tests that drive the real host driver against the emulated pucks in one process all need
+the same five objects and the same teardown order (host first, so its last frames still
+reach the pucks; then the pucks' thread, their physics, both bus ends)::
+
+    with can_rig(MujocoArm(q0=START), wam={"pacing": "torque"}, host=OPTIONS) as (wam, backend):
+        backend.open()
+        ...
+"""
+from __future__ import annotations
+
+import contextlib
+import uuid
+from collections.abc import Iterator
+from typing import Any
+
+import can
+
+from wamctl.drivers.can import CanBackend, VirtualWam
+
+
+@contextlib.contextmanager
+def can_rig(physics: Any, *, wam: dict[str, Any] | None = None,
+            host: dict[str, Any] | None = None) -> Iterator[tuple[VirtualWam, CanBackend]]:
+    """``VirtualWam(physics, zeroed=True, awake=True, **wam)`` started on one end of a fresh
+    ``virtual`` channel, ``CanBackend(**host)`` on the other; everything closed on exit,
+    ``physics`` included."""
+    channel = f"rig-{uuid.uuid4().hex}"
+    wam_bus = can.Bus(interface="virtual", channel=channel)
+    host_bus = can.Bus(interface="virtual", channel=channel)
+    emulator = VirtualWam(wam_bus, physics, **{"zeroed": True, "awake": True, **(wam or {})}).start()
+    backend = CanBackend(bus=host_bus, **(host or {}))
+    try:
+        yield emulator, backend
+    finally:
+        backend.close()
+        emulator.stop()
+        physics.close()
+        wam_bus.shutdown()
+        host_bus.shutdown()
