@@ -53,6 +53,12 @@ pacing) sees the bus as the sender drove it. The hub reads at most
 :data:`RECV_SIZE` bytes (a few frames) per call, as the stamp is the last
 segment's; without kernel stamps it falls back to its own clock.
 
+A node may also live inside the hub's own process (:meth:`CanHub.attach`, one per
+hub): it hears the channel's frames as calls in the hub's thread as soon as they are
+read, and what it sends (:meth:`CanHub.emit`) reaches every client. That is how
+``wamctl emulate --serve`` makes the virtual WAM the bus itself
+(:mod:`wamctl.drivers.can.emulator.on_hub`): one process to wake per frame, not two.
+
 The hub binds 127.0.0.1 only: nothing it relays leaves the machine. One
 thread multiplexes every client with :mod:`selectors`; sockets have
 ``TCP_NODELAY`` and re-armed ``TCP_QUICKACK``, so neither end's Nagle
