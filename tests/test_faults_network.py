@@ -16,6 +16,7 @@ PACKAGES = ("wamctl", "drivers", "tasks", "tools")
 SOCKET_MODULES = {
     "drivers/can/ball_udp.py": "ball positions over loopback UDP (loopback enforced)",
     "drivers/can/hub.py": "software CAN bus over loopback TCP (binds 127.0.0.1 only, tested)",
+    "drivers/can/hub_wire.py": "the hub probe: connects to loopback addresses only (refuses any other, tested)",
     "wamctl/campaign/network.py": "the audit itself (wraps socket methods, opens none)",
 }
 #: Network clients that have no business in this project.
