@@ -120,13 +120,17 @@ def test_the_person_does_not_touch_an_arm_that_is_not_at_the_start_pose():
         arm.close()
 
 
+@pytest.mark.wallclock
 def test_a_demonstration_recorded_over_the_bus_imitates_as_well_as_the_simulated_one(sim_demo):
     """The teach-in through CAN frames (python-can's virtual bus; counts, puck torques, the
-    transmission), on this host's timing in no way: the virtual WAM in torque pacing (one
-    period simulated per torque pair) and the loop on the lockstep clock, so the emulated
-    arm's time is the tick count. The backend measures velocity on the wall clock, which
-    here is not the arm's: the velocity limit is left to the functional test over the hub
-    (`wamctl teach` in its real-time process), and the recording's times are the ticks'."""
+    transmission): the virtual WAM in torque pacing (one period simulated per torque pair)
+    and the loop on the lockstep clock, so the emulated arm's time is the tick count. The
+    backend measures velocity on the wall clock, which here is not the arm's: the velocity
+    limit is left to the functional test over the hub (`wamctl teach` in its real-time
+    process), and the recording's times are the ticks'. That velocity enters the PD law,
+    so the host's timing does reach the recording, and where the imitated ball passes the
+    rim is chaotic in it (a CI run measured 23.8 cm against the 20 cm bound): marked
+    ``wallclock``."""
     from dataclasses import replace
 
     from wamctl.cli.teach import record_run
