@@ -47,9 +47,10 @@ class Emulator:
         self.process = subprocess.Popen(
             # torque pacing: in the slow guest the arm must not run on between ticks
             # (the protocol is under test); the emulated operator re-activates the
-            # WAM after each fault, which demotes it to Shift-idle
+            # WAM after each fault, which demotes it to Shift-idle; --no-rt: in the 1 GB
+            # guest the emulator's locked memory and FIFO priority are not what is tested
             [sys.executable, "-m", "wamctl", "emulate", "-i", "socketcan", "-c", CHANNEL, "--activate",
-             "--pacing", "torque", "--auto-activate", "0.5"],
+             "--pacing", "torque", "--auto-activate", "0.5", "--no-rt"],
             stdin=subprocess.PIPE, stdout=subprocess.DEVNULL, stderr=self._log, cwd=workdir,
             env=env, text=True)
 
