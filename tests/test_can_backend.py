@@ -376,6 +376,9 @@ def test_garbage_on_the_bus_is_counted_and_harmless(rig):
     q = random_pose(rng)
     r = fault_rig(rig)
     r.arm.place(q)
+    # the held arm jumps to q, which no motor can in one tick (whether the replies look
+    # implausible would depend on how long the garbage takes to send): forget the counts
+    r.backend._cycle.tracker.forget_counts()
     before = r.backend.stats.frames_received
     sent = r.wam.send_garbage(3000, seed=7)
     for _ in range(20):
