@@ -39,3 +39,22 @@ def can_rig(physics: Any, *, wam: dict[str, Any] | None = None,
         physics.close()
         wam_bus.shutdown()
         host_bus.shutdown()
+
+
+def run_cycles_at_home(backend: CanBackend, cycles: int = 50) -> None:
+    """Open and activate ``backend`` against a zeroed, held virtual WAM at HOME and run
+    ``cycles`` read/zero-torque cycles: every one OK, the arm read at HOME, the eight pucks
+    found, no reply missed and no frame the host did not expect."""
+    import numpy as np
+
+    from wamctl.backend import Status
+    from wamctl.robot import HOME
+
+    backend.open()
+    backend.activate()
+    assert sorted(backend.pucks) == [1, 2, 3, 4, 5, 6, 7, 10]
+    for _ in range(cycles):
+        state = backend.read()
+        assert backend.write(np.zeros(7)) is Status.OK, backend.fault
+    np.testing.assert_allclose(state.q, HOME, atol=1e-3)
+    assert backend.stats.missed_replies == 0 and backend.stats.unexpected == 0

@@ -20,6 +20,7 @@ import can
 import numpy as np
 import pytest
 from can.interfaces.socketcand import socketcand as python_can_socketcand
+from can_rig import run_cycles_at_home
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -314,14 +315,7 @@ def test_the_can_backend_runs_the_virtual_wam_over_the_hub_and_sees_injected_bus
     # generous deadlines: host and pucks share this interpreter (and its GIL) here
     backend = CanBackend(bus=connect(hub), reply_timeout=0.05, query_timeout=0.5, zeroing="refuse")
     try:
-        backend.open()
-        backend.activate()
-        assert sorted(backend.pucks) == [1, 2, 3, 4, 5, 6, 7, 10]
-        for _ in range(50):
-            state = backend.read()
-            assert backend.write(np.zeros(7)) is Status.OK, backend.fault
-        np.testing.assert_allclose(state.q, HOME, atol=1e-3)
-        assert backend.stats.missed_replies == 0 and backend.stats.unexpected == 0
+        run_cycles_at_home(backend, 50)
         hub.inject_error("can0", 0x040)
         for _ in range(20):
             backend.read()

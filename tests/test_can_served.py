@@ -18,6 +18,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from can_rig import run_cycles_at_home
 
 from wamctl.backend import Status
 from wamctl.drivers.can import CanBackend, HeldArm, VirtualWam
@@ -55,14 +56,7 @@ def test_the_can_backend_runs_the_virtual_wam_on_the_bus_it_serves_and_a_sniffer
     # generous deadlines: host and pucks share this interpreter (and its GIL) here
     backend = CanBackend(bus=connect(port), reply_timeout=0.05, query_timeout=0.5, zeroing="refuse")
     try:
-        backend.open()
-        backend.activate()
-        assert sorted(backend.pucks) == [1, 2, 3, 4, 5, 6, 7, 10]
-        for _ in range(50):
-            state = backend.read()
-            assert backend.write(np.zeros(7)) is Status.OK, backend.fault
-        np.testing.assert_allclose(state.q, HOME, atol=1e-3)
-        assert backend.stats.missed_replies == 0 and backend.stats.unexpected == 0
+        run_cycles_at_home(backend, 50)
         assert wam.stats.torque_pairs >= 50          # the host's torques reached the pucks
         heard = []
         deadline = time.monotonic() + 5.0

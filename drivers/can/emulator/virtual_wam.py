@@ -183,7 +183,6 @@ class VirtualWam:
         self._idle_reads: int | None = None   # mode_reads when the WAM was last seen active
         #: monotonic time the WAM fell from Shift-activate to Shift-idle (operator's cue)
         self._fell_idle_at: float | None = None
-        self._fell_idle_at_was = 0.0
         #: the operator's look at the arm: (since when, the joint angles then)
         self._rest_reference: tuple[float, np.ndarray] | None = None
         #: while a GET P is answered before the simulation reached it: how far ahead [s]
@@ -310,10 +309,11 @@ class VirtualWam:
             return
         now = time.monotonic()
         if now >= self._fell_idle_at + self.auto_activate and self._arm_at_rest(now):
+            since_fall = now - self._fell_idle_at
             self._fell_idle_at = None
             self.stats.auto_activations += 1
-            self.press(PendantButton.ACTIVATE, by=f"operator ({now - self._fell_idle_at_was:.1f} s after "
-                                                  f"the fall, the arm at rest)")
+            self.press(PendantButton.ACTIVATE, by=f"operator ({since_fall:.1f} s after the fall, "
+                                                  f"the arm at rest)")
 
     def _arm_at_rest(self, now: float) -> bool:
         """The operator's look at the arm: no joint has moved faster than
@@ -332,7 +332,7 @@ class VirtualWam:
         for event in self.board.take_events():
             self.history.append(event)
             if event.kind == "fell_idle":
-                self._fell_idle_at = self._fell_idle_at_was = time.monotonic()
+                self._fell_idle_at = time.monotonic()
                 self._rest_reference = None
             elif event.kind == "pendant" and self.board.safety.mode is p.SafetyMode.ESTOP:
                 self._fell_idle_at = None
