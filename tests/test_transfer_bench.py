@@ -114,6 +114,24 @@ def test_bench_transfer_prints_one_json_object_and_a_figure(capsys, tmp_path):
     assert out.is_file() and report["figure"] == str(out)
 
 
+@pytest.mark.slow
+def test_bench_transfer_does_not_depend_on_the_number_of_workers(capsys, tmp_path):
+    from wamctl.cli import main
+
+    reports = []
+    for workers in ("1", "2"):
+        assert main(["bench", "transfer", "--realities", "2", "--cap", "3", "--sim-budget", "2",
+                     "--replan-budget", "2", "--workers", workers, "--out", str(tmp_path / "t.png")]) == 0
+        reports.append(json.loads(capsys.readouterr().out))
+    serial, pooled = ({name: (c["first"]["per_reality"], c["consistent"]["per_reality"],
+                              c["sim_rollouts_per_reality"]) for name, c in r["conditions"].items()}
+                      for r in reports)
+    assert serial == pooled
+    assert reports[0]["identification_abs_error_median"] == reports[1]["identification_abs_error_median"]
+    assert reports[0]["policies"] == {k: {**v, "cpu_s": reports[0]["policies"][k]["cpu_s"]}
+                                      for k, v in reports[1]["policies"].items()}
+
+
 def test_the_posterior_profile_narrows_what_was_identified_and_keeps_the_rest():
     from wamctl.drivers.sim.reality.adapt import posterior_profile
     from wamctl.drivers.sim.reality.randomize import RealityDraws

@@ -31,17 +31,25 @@ Medians and quartiles count a criterion not met within the cap as the cap
 (``reached`` says how many met it). ``sim_rollouts`` is the simulation the
 condition used before (and, for (d), between) its real rollouts; (b) and (c)
 train once for all realities, (d) re-plans per reality (its median is
-reported, plus (c)'s training). The figure (``--out``, default
+reported, plus (c)'s training). The two trainings, then every (reality,
+condition) pair, run as separate jobs on ``--workers`` processes; each job
+builds its world from its own seeds, so the result does not depend on the
+number of workers. The figure (``--out``, default
 ``bench-out/transfer.png``) shows both criteria per condition. Progress goes to
 stderr. CPU times are of this host under its load at the time.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import json
 import logging
+import os
+import resource
 import time
+from collections.abc import Callable
+from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +76,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="simulated rollouts of (d)'s re-planning per reality (default 60)")
     parser.add_argument("--profile", default="lab", help="reality profile whose ranges are drawn (default lab)")
     parser.add_argument("--out", type=Path, default=Path("bench-out/transfer.png"), help="the figure")
+    parser.add_argument("--workers", type=positive_int, default=os.cpu_count() or 1,
+                        help="worker processes (default: all CPUs; 1 runs in this process); the figures "
+                             "do not depend on it")
     parser.set_defaults(func=run)
 
 
@@ -81,63 +92,44 @@ def quartiles(values: list[int | None], cap: int) -> dict[str, Any]:
 
 def run(args: argparse.Namespace) -> int:
     from ..errors import ConfigError
-    from ..tasks import load_task
 
-    adapt = importlib.import_module("wamctl.drivers.sim.reality.adapt")
-    randomize = importlib.import_module("wamctl.drivers.sim.reality.randomize")
     profiles = importlib.import_module("wamctl.drivers.sim.reality.profile")
+    randomize = importlib.import_module("wamctl.drivers.sim.reality.randomize")
     profile = profiles.resolve_reality(args.profile, source="--profile")
     if not profile.ranges:
         raise ConfigError("states no ranges to draw realities from", source="--profile", value=args.profile)
     started = time.monotonic()
-    task = load_task("ballcup")
-    theta_demo = task.initial_params()
-    hyper = task.default_hyper("power")
     seed, cap = int(args.seed), int(args.cap)
-
-    def train(name: str, reality: Any) -> Any:
-        world = adapt.World(task, reality)
-        try:
-            result = adapt.power_protocol(world, theta_demo, hyper, seed, args.sim_budget)
-        finally:
-            world.close()
-        log.info("transfer: %s policy: %d simulated rollouts, first success %s, consistent %s",
-                 name, result.rollouts, result.first, result.consistent)
-        return result
-
-    nominal = train("nominal-sim", None)
-    randomized = train("randomised-sim", randomize.RealityDraws(profile, seed).to_dict())
-    outcomes: dict[str, dict[str, list[Any]]] = {c: {"first": [], "consistent": [], "cpu_s": [], "sim": []}
-                                                 for c in CONDITIONS}
-    identification: list[dict[str, Any]] = []
-    for i in range(args.realities):
-        truth = profiles.draw(profile, randomize.draw_seed(seed + 1, i))
-        real = truth.to_dict(record=True)
-        for name, theta, sim in (("imitation", theta_demo, 0), ("nominal_sim", nominal.mean, nominal.rollouts),
-                                 ("randomized_sim", randomized.mean, randomized.rollouts)):
-            world = adapt.World(task, real)
-            try:
-                result = adapt.power_protocol(world, theta, hyper, seed + 1 + i, cap)
-            finally:
-                world.close()
-            _record(outcomes[name], result.first, result.consistent, result.cpu_s, sim)
-            log.info("transfer: reality %d/%d %s: first %s, consistent %s (%d real rollouts)", i + 1,
-                     args.realities, name, result.first, result.consistent, result.rollouts)
-        world = adapt.World(task, real)
-        try:
-            transferred = world.run(randomized.mean)
-            adapted = adapt.identify_then_replan(task, transferred, nominal.first_log, randomized.mean, profile,
-                                                 hyper, seed + 1 + i, args.replan_budget)
-            result = adapt.power_protocol(world, adapted.theta, hyper, seed + 1 + i, cap - 1)
-        finally:
-            world.close()
-        first = 1 if transferred.success else (None if result.first is None else result.first + 1)
-        consistent = None if result.consistent is None else result.consistent + 1
-        _record(outcomes["identify_replan"], first, consistent, result.cpu_s,
-                randomized.rollouts + adapted.sim.rollouts)
-        identification.append(_identification_error(truth, adapted.reality))
-        log.info("transfer: reality %d/%d identify_replan: first %s, consistent %s (re-planned in %d simulated "
-                 "rollouts)", i + 1, args.realities, first, consistent, adapted.sim.rollouts)
+    with contextlib.ExitStack() as stack:
+        pool = None if args.workers == 1 else stack.enter_context(ProcessPoolExecutor(max_workers=args.workers))
+        submit = _submitter(pool)
+        # the two simulation policies, side by side
+        trainings = {"nominal-sim": submit(_train, args.profile, None, seed, args.sim_budget),
+                     "randomised-sim": submit(_train, args.profile, randomize.RealityDraws(profile, seed).to_dict(),
+                                              seed, args.sim_budget)}
+        nominal, randomized = (_logged_training(name, job.result()) for name, job in trainings.items())
+        # then every (reality, condition) pair as one job: each builds its own world from its own
+        # seeds, so the figures do not depend on --workers
+        policies = {"imitation": (None, 0), "nominal_sim": (nominal.mean, nominal.rollouts),
+                    "randomized_sim": (randomized.mean, randomized.rollouts)}
+        jobs = []
+        for i in range(args.realities):
+            for name, (theta, sim) in policies.items():
+                jobs.append((i, name, sim, submit(_transfer, args.profile, seed, i, theta, cap)))
+            jobs.append((i, "identify_replan", randomized.rollouts,
+                         submit(_identify_replan, args.profile, seed, i, randomized.mean, nominal.first_log,
+                                cap, args.replan_budget)))
+        outcomes: dict[str, dict[str, list[Any]]] = {c: {"first": [], "consistent": [], "cpu_s": [], "sim": []}
+                                                     for c in CONDITIONS}
+        identification: list[dict[str, Any]] = []
+        for i, name, sim, job in jobs:
+            done = job.result()
+            _record(outcomes[name], done["first"], done["consistent"], done["cpu_s"], sim + done.get("replan", 0))
+            if "identification" in done:
+                identification.append(done["identification"])
+            log.info("transfer: reality %d/%d %s: first %s, consistent %s (%d real rollouts%s)", i + 1,
+                     args.realities, name, done["first"], done["consistent"], done["rollouts"],
+                     f", re-planned in {done['replan']} simulated" if "replan" in done else "")
     conditions = {}
     for name in CONDITIONS:
         o = outcomes[name]
@@ -151,14 +143,100 @@ def run(args: argparse.Namespace) -> int:
     figure = _figure(conditions, cap, args.out, args.realities)
     print(json.dumps({
         "bench": "transfer", "realities": args.realities, "seed": seed, "cap": cap, "profile": profile.name,
-        "sim_budget": args.sim_budget, "replan_budget": args.replan_budget,
+        "sim_budget": args.sim_budget, "replan_budget": args.replan_budget, "workers": args.workers,
         "protocol": "PoWER; mean executed every 5 rollouts; consistent = 9 of 10 executions of the mean; "
                     "every execution counted; not reached within the cap counted as the cap",
         "conditions": conditions,
         "policies": {"nominal_sim": nominal.to_dict(), "randomized_sim": randomized.to_dict()},
         "identification_abs_error_median": _median_errors(identification),
-        "wall_s": round(time.monotonic() - started, 1), "figure": figure}))
+        "wall_s": round(time.monotonic() - started, 1), "cpu_s": round(_cpu_s(), 1), "figure": figure}))
     return 0
+
+
+# -- the jobs (module-level: a worker process runs them) ----------------------------------------
+def _submitter(pool: Executor | None) -> Callable[..., Future[Any]]:
+    """``pool.submit``, or a submit that runs the job at once in this process (``--workers 1``)."""
+    if pool is not None:
+        return pool.submit
+
+    def now(fn: Callable[..., Any], *args: Any) -> Future[Any]:
+        done: Future[Any] = Future()
+        done.set_result(fn(*args))
+        return done
+    return now
+
+
+def _ballcup() -> tuple[Any, np.ndarray, dict[str, Any]]:
+    from ..tasks import load_task
+
+    task = load_task("ballcup")
+    return task, task.initial_params(), task.default_hyper("power")
+
+
+def _truth(profile_name: str, seed: int, i: int) -> Any:
+    """Reality ``i`` of the bench: drawn from the profile's ranges with the seed of its index."""
+    profiles = importlib.import_module("wamctl.drivers.sim.reality.profile")
+    randomize = importlib.import_module("wamctl.drivers.sim.reality.randomize")
+    profile = profiles.resolve_reality(profile_name, source="--profile")
+    return profiles.draw(profile, randomize.draw_seed(seed + 1, i))
+
+
+def _train(profile_name: str, reality: Any, seed: int, budget: int) -> Any:
+    """A simulation policy: PoWER's protocol in the nominal (``reality`` None) or a randomised sim."""
+    adapt = importlib.import_module("wamctl.drivers.sim.reality.adapt")
+    task, theta_demo, hyper = _ballcup()
+    world = adapt.World(task, reality)
+    try:
+        return adapt.power_protocol(world, theta_demo, hyper, seed, budget)
+    finally:
+        world.close()
+
+
+def _logged_training(name: str, result: Any) -> Any:
+    log.info("transfer: %s policy: %d simulated rollouts, first success %s, consistent %s",
+             name, result.rollouts, result.first, result.consistent)
+    return result
+
+
+def _transfer(profile_name: str, seed: int, i: int, theta: np.ndarray | None, cap: int) -> dict[str, Any]:
+    """Conditions (a)-(c) on reality ``i``: PoWER on the arm from ``theta`` (None: the demo)."""
+    adapt = importlib.import_module("wamctl.drivers.sim.reality.adapt")
+    task, theta_demo, hyper = _ballcup()
+    world = adapt.World(task, _truth(profile_name, seed, i).to_dict(record=True))
+    try:
+        result = adapt.power_protocol(world, theta_demo if theta is None else theta, hyper, seed + 1 + i, cap)
+    finally:
+        world.close()
+    return {"first": result.first, "consistent": result.consistent, "rollouts": result.rollouts,
+            "cpu_s": result.cpu_s}
+
+
+def _identify_replan(profile_name: str, seed: int, i: int, theta: np.ndarray, nominal_first: Any, cap: int,
+                     replan_budget: int) -> dict[str, Any]:
+    """Condition (d) on reality ``i``: ``theta`` once on the arm, identify, re-plan, PoWER on the arm."""
+    adapt = importlib.import_module("wamctl.drivers.sim.reality.adapt")
+    profiles = importlib.import_module("wamctl.drivers.sim.reality.profile")
+    task, _, hyper = _ballcup()
+    profile = profiles.resolve_reality(profile_name, source="--profile")
+    truth = _truth(profile_name, seed, i)
+    world = adapt.World(task, truth.to_dict(record=True))
+    try:
+        transferred = world.run(theta)
+        adapted = adapt.identify_then_replan(task, transferred, nominal_first, theta, profile, hyper,
+                                             seed + 1 + i, replan_budget)
+        result = adapt.power_protocol(world, adapted.theta, hyper, seed + 1 + i, cap - 1)
+    finally:
+        world.close()
+    first = 1 if transferred.success else (None if result.first is None else result.first + 1)
+    consistent = None if result.consistent is None else result.consistent + 1
+    return {"first": first, "consistent": consistent, "rollouts": result.rollouts + 1, "cpu_s": result.cpu_s,
+            "replan": adapted.sim.rollouts, "identification": _identification_error(truth, adapted.reality)}
+
+
+def _cpu_s() -> float:
+    """CPU time of this process and its finished children [s]."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
 def _record(o: dict[str, list[Any]], first: int | None, consistent: int | None, cpu: float, sim: int) -> None:
