@@ -164,6 +164,7 @@ def test_clock_pacing_simulates_each_frame_at_its_bus_timestamp():
                 counts = [p.decode_position(host_bus.recv(timeout=0.05).data) for _ in range(N_JOINTS)]
                 theta = np.array(counts) * 2 * np.pi / 4096
                 q_reply = p.WAM7_TRANSMISSION.m2jp @ theta
+                wam._advance_to(msg.timestamp)    # the exact simulation to the request's instant
                 worst = max(worst, float(np.max(np.abs(q_reply - np.array(wam.snapshot()["q"])))))
                 got.extend(counts)
         assert worst < 1e-3, worst
@@ -225,6 +226,63 @@ def test_clock_pacing_simulates_the_time_between_frames_and_drops_stale_torques(
         first_zero = held.index(False)
         assert first_zero == pytest.approx(HOLD_TIMEOUT / 0.002, abs=1.5) and not any(held[first_zero:])
         assert wam.stats.dropped_s == 0.0 and wam.stats.late_events == 0
+    finally:
+        wam_bus.shutdown()
+        host_bus.shutdown()
+
+
+def test_clock_pacing_simulates_before_what_the_arm_feels_not_before_a_plain_read():
+    """A GET of MODE (the host's safety poll) is answered where the simulation stands: it
+    changes nothing the arm feels and its answer does not depend on the arm. A torque
+    frame, a SET and a GET of P are simulated up to first."""
+    t0 = time.time() - 0.5
+    wam_bus, host_bus = virtual_pair()
+    arm = HeldArm()
+    wam = VirtualWam(wam_bus, arm, pacing="clock", zeroed=True, awake=True)
+    wam._t_sim = t0                        # as start() would have set it, without the thread
+    wam.press("activate")
+    mode = p.motor_properties(200)["MODE"]
+    try:
+        def frame(node: int, data: bytes, t: float) -> can.Message:
+            return can.Message(arbitration_id=p.encode_id(p.HOST_ID, node), data=data,
+                               is_extended_id=False, timestamp=t)
+
+        wam.receive(frame(p.SAFETY_PUCK_ID, p.encode_get(mode), t0 + 0.003))
+        wam.receive(frame(3, p.encode_get(mode), t0 + 0.004))
+        assert arm.simulated == 0.0                        # two plain reads: nothing simulated
+        assert host_bus.recv(timeout=0.05) is not None     # ... and answered
+        wam.receive(frame(3, p.encode_get(p.motor_properties(200)["P"]), t0 + 0.005))
+        assert arm.simulated == pytest.approx(0.005, abs=1e-6)    # P: the arm at its time
+        wam.receive(frame(3, p.encode_set(p.motor_properties(200)["TSTOP"], 0), t0 + 0.007))
+        assert arm.simulated == pytest.approx(0.007, abs=1e-6)    # a SET: simulated up to first
+        torque = timed_frames(t0 + 0.0083, 1, seed=1)[1]           # a packed-torque frame
+        wam.receive(torque)
+        assert arm.simulated == pytest.approx(0.009, abs=1e-6)
+        assert wam.stats.late_events == 0
+    finally:
+        wam_bus.shutdown()
+        host_bus.shutdown()
+
+
+def test_between_frames_clock_pacing_follows_the_clock_one_physics_step_at_a_time():
+    """The emulator's thread, 30 ms behind the clock (the host paused): every poll simulates
+    one piece of MAX_CHUNK and says it is due again at once, so a request arriving in between
+    waits for one step of physics, never for the whole catch-up."""
+    from wamctl.drivers.can.emulator.virtual_wam import CLOCK_LAG, MAX_CHUNK
+
+    wam_bus, host_bus = virtual_pair()
+    arm = HeldArm()
+    wam = VirtualWam(wam_bus, arm, pacing="clock", zeroed=True, awake=True)
+    try:
+        wam._t_sim = time.time() - 0.030
+        pieces = []
+        while (timeout := wam.poll()) == 0.0:
+            pieces.append(arm.simulated)
+            assert len(pieces) < 100
+        steps = np.diff([0.0, *pieces])
+        assert len(steps) >= 20 and np.all(steps <= MAX_CHUNK + 1e-12)
+        assert time.time() - CLOCK_LAG - wam._t_sim < MAX_CHUNK + 0.002   # caught up
+        assert 0.0 < timeout <= CLOCK_LAG + MAX_CHUNK + 1e-3
     finally:
         wam_bus.shutdown()
         host_bus.shutdown()

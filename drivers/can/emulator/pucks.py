@@ -375,6 +375,15 @@ class PuckBoard:
         source, _, to_group = p.decode_id(msg.arbitration_id)
         return source == p.HOST_ID and to_group and msg.data[0] == self.position_prop
 
+    def is_plain_read(self, msg: can.Message) -> bool:
+        """A GET (one byte, no SET flag) of any property but P, from anyone: its answer
+        does not depend on the arm's state and it changes nothing (clock pacing handles
+        it without simulating up to it first)."""
+        if msg.is_error_frame or msg.is_remote_frame or msg.is_extended_id or len(msg.data) != 1:
+            return False
+        prop = msg.data[0]
+        return not prop & p.SET_FLAG and prop != self.position_prop
+
     def _addressed(self, destination: int, to_group: bool) -> list[int]:
         if not to_group:
             if destination in self.pucks or destination == p.SAFETY_PUCK_ID:

@@ -27,9 +27,13 @@ Two pacings:
     them. A GET P up to :data:`EXTRAPOLATION_LIMIT` ahead of the simulation is
     answered *before* the simulation is advanced to it (the host is waiting),
     from the state extrapolated to the request, ``q + h dq + h^2/2 ddq``; the
-    simulation then advances exactly. Between
-    frames the physics follows the wall clock :data:`CLOCK_LAG` behind; frames
-    handled later than that are counted (``late_events``).
+    simulation advances through it exactly with the next torque frame (or the
+    clock). A plain read (a GET of any property
+    but P) is handled without simulating first: it changes nothing the arm
+    feels. Between frames the physics follows the wall clock :data:`CLOCK_LAG`
+    behind, in pieces of :data:`MAX_CHUNK`, the bus looked at after each (a
+    request never waits for more than one physics step); frames handled later
+    than :data:`CLOCK_LAG` are counted (``late_events``).
 
 Reported positions are ``floor(J2MP q CTS / 2 pi) + offset`` counts, where
 ``offset`` is set by the host's P writes; at power-up (``zeroed=False``) the
@@ -86,13 +90,23 @@ HOLD_TIMEOUT = 0.05
 #: Simulated time the "clock" pacing catches up at most at once [s] (the
 #: rest of a longer gap is dropped and counted: the emulator was stopped).
 MAX_CATCH_UP = 0.1
-#: "clock" pacing: between frames the physics trails the wall clock by this [s].
-CLOCK_LAG = 0.004
+#: "clock" pacing: between frames the physics trails the wall clock by this [s]: a frame
+#: handled up to this long after its bus time is still simulated at that time. It was 4 ms:
+#: then every torque frame found the physics 4-6 ms behind and simulated that first (with
+#: the ball and string ~1 ms of CPU on our VM), and a GET P right behind it waited
+#: (traced with ftrace: 1.4-3 ms replies at the start of every rollout). 1 ms covers the
+#: emulator's own handling delay here (frames later than that are counted, ``late_events``).
+CLOCK_LAG = 0.001
+#: "clock" pacing: between frames the physics follows the clock in pieces of at most this
+#: [s], one physics step of the scene: after each the bus is looked at again, so a GET P
+#: that arrives while the emulator simulates waits for one step (~0.2 ms of CPU), not for
+#: the whole catch-up (traced: 2.8-6.4 ms of simulated time, 0.6-1.2 ms of CPU, at once).
+MAX_CHUNK = 0.001
 #: "clock" pacing: a GET P this far ahead of the simulation at most is answered from the
 #: state extrapolated to it, before simulating [s]. Between a host's cycles the physics
-#: trails the clock by CLOCK_LAG, so the first request after a pause (the start of every
-#: rollout) is 4-6 ms ahead: simulating that first (with the ball and string, ~1 ms of CPU
-#: here) made its replies miss the host's 1 ms deadline. The extrapolation's error is the
+#: trails the clock by up to CLOCK_LAG + MAX_CHUNK, so a request finds it 1-2 ms behind
+#: (after a stall of the emulator, more): simulating that first (with the ball and string,
+#: ~0.2 ms of CPU per ms here) would delay the replies the host waits for. The error is the
 #: third-order term, jerk h^3 / 6: at 100 rad/s^3 over 8 ms, 9e-6 rad, a quarter of a J1
 #: encoder count (the acceleration is re-evaluated whenever the torques change).
 EXTRAPOLATION_LIMIT = 0.008
@@ -187,6 +201,10 @@ class VirtualWam:
         self._rest_reference: tuple[float, np.ndarray] | None = None
         #: while a GET P is answered before the simulation reached it: how far ahead [s]
         self._ahead = 0.0
+        #: clock pacing: the torques changed since the physics last evaluated its acceleration
+        self._accel_stale = False
+        #: simulated time of the last ball position sent [s]
+        self._ball_sent_at = -math.inf
         self.board = PuckBoard(config if config is not None else WamConfig(**settings), self._positions)
         self._lock = threading.RLock()
         self._thread: threading.Thread | None = None
@@ -266,9 +284,7 @@ class VirtualWam:
             if msg is not None:
                 self.receive(msg)
             self._send_due()
-            now = time.time()
-            if self.pacing == "clock" and now - CLOCK_LAG - self._t_sim >= self.physics.period \
-                    and self._advance_to(now - CLOCK_LAG):
+            if self.pacing == "clock" and self._follow_clock(time.time()):
                 self._publish_ball()
             self._operator()
         return self._next_timeout()
@@ -284,7 +300,7 @@ class VirtualWam:
         if self._scheduled:
             due.append(self._scheduled[0][0])
         if self.pacing == "clock":
-            due.append(now + (self._t_sim + self.physics.period + CLOCK_LAG - time.time()))
+            due.append(now + (self._t_sim + MAX_CHUNK + CLOCK_LAG - time.time()))
         if self._fell_idle_at is not None and self.auto_activate is not None:
             due.append(max(self._fell_idle_at + self.auto_activate, now + 0.02))   # he keeps looking
         return max(0.0, min(due) - now)
@@ -347,8 +363,7 @@ class VirtualWam:
         with self._lock:
             mode = self.board.press(button, by=by)
             self._report()
-            if self.pacing == "clock":
-                self.physics.torques_changed(*self.board.joint_torques())
+            self._accel_stale = True
             return mode
 
     def silence(self, node: int, silent: bool = True) -> None:
@@ -410,6 +425,9 @@ class VirtualWam:
             if self.board.is_position_request(msg) and 0.0 < t - self._t_sim < EXTRAPOLATION_LIMIT:
                 # the replies first, from the state extrapolated to t (the host waits
                 # for them); the simulation to t after, off the critical path
+                if self._accel_stale:
+                    self.physics.torques_changed(*self.board.joint_torques())
+                    self._accel_stale = False
                 self._ahead = t - self._t_sim
                 try:
                     self.handle(msg)
@@ -418,9 +436,14 @@ class VirtualWam:
                 push = getattr(self.bus, "push", None)
                 if push is not None:     # a bus that batches writes: the replies out now
                     push()
-                advanced = self._advance_to(t)
+                # not simulated to t now: the torques that follow (~0.5 ms later) are, in
+                # one go (a tick in two physics steps, not three: mj_step is most of the
+                # pucks' CPU), or the clock is, if none follow
+                advanced = False
             else:
-                advanced = self._advance_to(t)
+                # a read changes nothing the arm feels, and its answer (other than P) does
+                # not depend on where the arm is: no simulation before it
+                advanced = not self.board.is_plain_read(msg) and self._advance_to(t)
                 self.handle(msg)
             if advanced:
                 self._publish_ball()
@@ -434,8 +457,13 @@ class VirtualWam:
         if board.stats.torque_frames != frames:
             self._last_torque_time = self._t_sim    # clock pacing's watchdog (simulated wall time)
         if self.pacing == "clock":
-            if board.torque_version != version:
+            if board.stats.torque_pairs != pairs:
+                # the tick's torques are complete: the acceleration the extrapolation of the
+                # next GET P uses, now, off its critical path, once a tick (not per frame)
                 self.physics.torques_changed(*board.joint_torques())
+                self._accel_stale = False
+            elif board.torque_version != version:
+                self._accel_stale = True    # evaluated when a GET P needs it
         elif board.stats.torque_pairs != pairs:
             self._step()
 
@@ -501,6 +529,17 @@ class VirtualWam:
         self.stats.unstamped += 1
         return now
 
+    def _follow_clock(self, now: float) -> bool:
+        """Clock pacing between frames: one piece (:data:`MAX_CHUNK`) towards ``now -
+        CLOCK_LAG`` if the physics trails it by that much. False if nothing was simulated."""
+        target = now - CLOCK_LAG
+        if target - self._t_sim > MAX_CATCH_UP:   # the emulator itself was stopped: drop the excess
+            self.stats.dropped_s += target - MAX_CATCH_UP - self._t_sim
+            self._t_sim = target - MAX_CATCH_UP
+        if target - self._t_sim < MAX_CHUNK:
+            return False
+        return self._advance_to(self._t_sim + MAX_CHUNK)
+
     def _advance_to(self, t: float) -> bool:
         """Clock pacing: simulate from the last event to wall time ``t`` under the
         torques held since (zero from :data:`HOLD_TIMEOUT` after the last torque
@@ -526,14 +565,23 @@ class VirtualWam:
         except Exception as err:   # noqa: BLE001 - an unstable sim must not kill the pucks
             self.stats.physics_error = str(err)
         self._t_sim = t
+        self._accel_stale = False   # the physics' last step evaluated it under these torques
         self.stats.steps += 1
         return True
 
     def _publish_ball(self) -> None:
-        if self._ball is not None:
-            position = self.physics.ball_position()
-            if position is not None:
-                self._ball.send(self.physics.sim_time(), position)
+        """The ball's position on the UDP stream, once per simulated period (events split
+        periods into pieces; a tracker samples at 100-240 Hz, and each datagram costs a
+        system call in the pucks' thread)."""
+        if self._ball is None:
+            return
+        now = self.physics.sim_time()
+        if now - self._ball_sent_at < self.physics.period - 1e-9 and now >= self._ball_sent_at:
+            return
+        position = self.physics.ball_position()
+        if position is not None:
+            self._ball.send(now, position)
+            self._ball_sent_at = now
 
     # -- sending --------------------------------------------------------------------------
     def _send(self, msg: can.Message) -> bool:
