@@ -366,6 +366,29 @@ def test_a_torque_the_pucks_cannot_deliver_is_refused_not_sent(rig):
         sniffer.shutdown()
 
 
+def test_after_a_fall_to_idle_the_arm_is_measured_where_it_lies_before_the_next_run(rig):
+    """An idled WAM sinks (here: J2 0.3 rad, J4 0.2 rad while idle). Re-activated, the
+    backend reads every puck anew with the start-up's deadline and restarts the velocity
+    filter, so a first tick whose replies come late starts from where the arm lies, at rest,
+    not from the counts before the fall (over CAN that gave J2 -540 N m at tick 0)."""
+    r = fault_rig(rig)
+    cts = np.array([r.backend.pucks[n].cts for n in p.WAM_PUCK_IDS])
+    r.wam.press("idle")
+    assert ticks_to_fault(r.backend) <= 2 and r.backend.fault.kind == "idle"
+    r.backend.deactivate()
+    fallen = r.backend.read().q.copy()
+    fallen[1] += 0.3
+    fallen[3] -= 0.2
+    r.arm.place(fallen)
+    activate(r)
+    for node in p.WAM_PUCK_IDS:       # the first tick's replies miss their deadline
+        r.wam.delay_replies(node, 0.1)
+    state = r.backend.read()
+    assert r.backend.stats.missed_replies > 0
+    assert_within_one_count(state.q, fallen, cts)
+    assert np.max(np.abs(state.dq)) < 0.5, state.dq
+
+
 # -- garbage ----------------------------------------------------------------------------------
 def category_sum(stats: CanStatistics) -> int:
     return sum(getattr(stats, name) for name in RECEIVE_CATEGORIES)

@@ -266,6 +266,11 @@ class CanBackend(Backend):
             link.send(frame.can_id, p.pack_torques([0, 0, 0, 0], setup.t_prop))
         link.set_group(p.Group.WAM, setup.mode_prop, p.MotorMode.TORQUE)
         self._latch.raise_if_tripped()
+        # where the arm is now, from every puck (the start-up's generous deadline) and with
+        # the velocity filter restarted: an idled WAM sinks, and a first loop tick whose
+        # replies came late would otherwise start from the counts before the fall (traced
+        # over CAN: J2 -540 N m, or J2 beyond its limit, at tick 0 of the next attempt)
+        self._first_cycle()
 
     def _query(self, nodes: Any, name: str) -> dict[int, int]:
         link, setup, _ = self._require()
