@@ -96,6 +96,27 @@ def test_move_to_reaches_the_goal_within_limits_on_a_model_arm():
     assert (np.array(summary["peak_velocity_rad_s"]) <= LIM.velocity * (1 + 1e-6)).all()
 
 
+def test_a_move_is_planned_again_from_where_the_arm_sank_while_it_was_activated():
+    """Planned from the pose read while the arm was idle, then the arm sinks 0.2 rad on J2
+    before the operator activates it: the move starts from where the arm is (tracking from
+    the old plan would have begun with the whole fall as its error)."""
+    from wamctl.moves import prepare_move, run_move
+
+    arm = FakeArm(q0=robot.START, dynamics=DYN)
+    arm.open()
+    loop = ControlLoop(arm, DYN)
+    prepared = prepare_move(loop, named_pose("home"))
+    sunk = arm._plant.q.copy()
+    sunk[1] += 0.2
+    arm._plant.q[:] = sunk
+    result = run_move(loop, prepared)
+    assert result.loop.ok, result.loop.fault
+    np.testing.assert_allclose(result.move.q_start, sunk)
+    assert result.max_error < 1e-3
+    first = np.abs(arm.sent[0] - DYN.gravity(sunk))
+    assert first.max() < 5.0, first        # N m: no tracking error to speak of at tick 0
+
+
 # -- against the MuJoCo backend -------------------------------------------------------------
 @pytest.fixture
 def sim(tmp_path, monkeypatch):

@@ -26,6 +26,7 @@ target range, which is what ``wamctl move home`` goes to: J4 = 3.1 - 0.05
 """
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,8 +40,13 @@ from .controllers import JointTracking, TrajectoryReference
 from .errors import ConfigError
 from .safety import SafetyLimits
 
+log = logging.getLogger(__name__)
+
 #: Time the loop keeps tracking the goal after the trajectory ends [s].
 SETTLE_TIME = 0.5
+#: A move whose arm is further than this from the plan's start once it is activated is
+#: planned again from where it is [rad] (an idled WAM sinks while the operator looks).
+REPLAN_TOLERANCE = 0.005
 #: Move targets keep this much further inside the soft limits [rad], so the
 #: tracking error around the goal cannot touch the safety position limit.
 TARGET_INSET = 0.01
@@ -292,11 +298,16 @@ class PreparedMove:
         Tracks :attr:`move` (as a :class:`MoveReference`), then holds the goal.
     n_ticks : int
         The move plus the settling time, in ticks.
+    limits, settle, gains :
+        What it was planned with (a re-plan from where the arm is uses the same).
     """
 
     move: JointMove
     controller: JointTracking
     n_ticks: int
+    limits: MoveLimits | None = None
+    settle: float = SETTLE_TIME
+    gains: dict[str, Any] = field(default_factory=dict)
 
 
 def prepare_move(loop: Any, q_goal: np.ndarray, *, limits: MoveLimits | None = None,
@@ -324,11 +335,27 @@ def prepare_move(loop: Any, q_goal: np.ndarray, *, limits: MoveLimits | None = N
     reference = move.as_reference(loop.period)
     gains: dict[str, Any] = {k: v for k, v in (("kp", kp), ("kd", kd)) if v is not None}
     controller = JointTracking(loop.dynamics, reference, **gains)
-    return PreparedMove(move, controller, len(reference) + int(math.ceil(settle / loop.period)))
+    return PreparedMove(move, controller, len(reference) + int(math.ceil(settle / loop.period)),
+                        limits, settle, gains)
 
 
 def run_move(loop: Any, prepared: PreparedMove) -> MoveResult:
-    """Run a :class:`PreparedMove` on ``loop``; see :func:`move_to`."""
+    """Run a :class:`PreparedMove` on ``loop``; see :func:`move_to`.
+
+    The backend is activated first (on an arm: the operator's Shift+Activate). An arm
+    that was idle meanwhile may have sunk: if it is more than :data:`REPLAN_TOLERANCE`
+    from where the move was planned to start, the move to the same goal is planned again
+    from where it is (a plan from where it was made the first tick's tracking error the
+    fall: traced over CAN, J2 -441 N m at tick 0 after a re-activation).
+    """
+    backend = loop.backend
+    backend.activate()
+    state = backend.read()
+    if float(np.max(np.abs(state.q - prepared.move.q_start))) > REPLAN_TOLERANCE:
+        log.info("the arm moved %.1f mrad while it was activated: move planned again from where it is",
+                 1e3 * float(np.max(np.abs(state.q - prepared.move.q_start))))
+        prepared = prepare_move(loop, prepared.move.q_goal, limits=prepared.limits, settle=prepared.settle,
+                                **prepared.gains)
     result = loop.run(prepared.controller, prepared.n_ticks)
     return MoveResult(prepared.move, result, prepared.move.q_goal - result.final_state.q)
 

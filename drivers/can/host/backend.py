@@ -104,7 +104,11 @@ from .options import CanOptions
 from .startup import PuckInfo, StartUp, WamSetup, stderr_notice
 
 #: How often activate() re-reads the safety MODE while waiting for the operator [s].
-ACTIVATE_POLL = 0.05
+#: Shift+Activate puts the pucks in TORQUE mode at once, and with no torques yet an arm
+#: falls from the moment it is pressed until the host notices and holds it: at 50 ms the
+#: first tick met J2 at ~1 rad/s (traced over CAN: J2 -441 N m, J4 -122 N m at tick 0);
+#: at 5 ms the fall is ~0.3 mrad (one MODE query of 2 frames per poll).
+ACTIVATE_POLL = 0.005
 
 
 class CanBackend(Backend):
