@@ -109,12 +109,13 @@ def test_a_move_is_planned_again_from_where_the_arm_sank_while_it_was_activated(
     sunk = arm._plant.q.copy()
     sunk[1] += 0.2
     arm._plant.q[:] = sunk
+    arm._plant.dq[1] = 0.3            # still sinking when activated: planned from rest all the same
     result = run_move(loop, prepared)
     assert result.loop.ok, result.loop.fault
     np.testing.assert_allclose(result.move.q_start, sunk)
     assert result.max_error < 1e-3
     first = np.abs(arm.sent[0] - DYN.gravity(sunk))
-    assert first.max() < 5.0, first        # N m: no tracking error to speak of at tick 0
+    assert first.max() < 20.0, first       # N m: the damping of 0.3 rad/s, no position error
 
 
 # -- against the MuJoCo backend -------------------------------------------------------------

@@ -312,13 +312,14 @@ class PreparedMove:
 
 def prepare_move(loop: Any, q_goal: np.ndarray, *, limits: MoveLimits | None = None,
                  settle: float = SETTLE_TIME, kp: np.ndarray | None = None,
-                 kd: np.ndarray | None = None) -> PreparedMove:
+                 kd: np.ndarray | None = None, from_rest: bool = False) -> PreparedMove:
     """Validate ``q_goal``, read the state through ``loop.backend`` and plan from it.
 
     Nothing moves yet (the backend is only opened and read), so a caller can
     show the plan and ask for confirmation first. Parameters as :func:`move_to`.
 
-    From outside the soft limits the move is planned from rest: an arm outside
+    ``from_rest`` plans from the measured pose at rest, whatever its velocity. From
+    outside the soft limits the move is planned from rest too: an arm outside
     them is one sinking onto a stop (an idled WAM's motors only brake), and a
     plan from its slow outward motion would go further out before it turns,
     which the path check refuses; the tracking controller takes up the motion.
@@ -331,7 +332,8 @@ def prepare_move(loop: Any, q_goal: np.ndarray, *, limits: MoveLimits | None = N
     state = backend.read()
     limits_ = loop.limits
     outside = bool(np.any((state.q < limits_.soft_lower) | (state.q > limits_.soft_upper)))
-    move = plan_move(state.q, goal, limits, dq_start=None if outside else state.dq, safety=limits_)
+    move = plan_move(state.q, goal, limits, dq_start=None if outside or from_rest else state.dq,
+                     safety=limits_)
     reference = move.as_reference(loop.period)
     gains: dict[str, Any] = {k: v for k, v in (("kp", kp), ("kd", kd)) if v is not None}
     controller = JointTracking(loop.dynamics, reference, **gains)
@@ -354,8 +356,10 @@ def run_move(loop: Any, prepared: PreparedMove) -> MoveResult:
     if float(np.max(np.abs(state.q - prepared.move.q_start))) > REPLAN_TOLERANCE:
         log.info("the arm moved %.1f mrad while it was activated: move planned again from where it is",
                  1e3 * float(np.max(np.abs(state.q - prepared.move.q_start))))
+        # from rest: a just-activated arm moves only by its fall, which the tracking takes
+        # up; a plan that continued it could overshoot a limit (traced: J4 to 3.9 rad)
         prepared = prepare_move(loop, prepared.move.q_goal, limits=prepared.limits, settle=prepared.settle,
-                                **prepared.gains)
+                                from_rest=True, **prepared.gains)
     result = loop.run(prepared.controller, prepared.n_ticks)
     return MoveResult(prepared.move, result, prepared.move.q_goal - result.final_state.q)
 
