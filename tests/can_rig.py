@@ -58,3 +58,17 @@ def run_cycles_at_home(backend: CanBackend, cycles: int = 50) -> None:
         assert backend.write(np.zeros(7)) is Status.OK, backend.fault
     np.testing.assert_allclose(state.q, HOME, atol=1e-3)
     assert backend.stats.missed_replies == 0 and backend.stats.unexpected == 0
+
+
+def assert_bus_off_within(backend: CanBackend, ticks: int = 20) -> None:
+    """Cycle ``backend`` (read, zero torques) until a tick fails; it must within ``ticks``,
+    on a ``bus_off`` fault."""
+    import numpy as np
+
+    from wamctl.backend import Status
+
+    for _ in range(ticks):
+        backend.read()
+        if backend.write(np.zeros(7)) is Status.ERROR:
+            break
+    assert backend.fault is not None and backend.fault.kind == "bus_off", backend.fault

@@ -20,7 +20,7 @@ import can
 import numpy as np
 import pytest
 from can.interfaces.socketcand import socketcand as python_can_socketcand
-from can_rig import run_cycles_at_home
+from can_rig import assert_bus_off_within, run_cycles_at_home
 from hypothesis import given
 from hypothesis import strategies as st
 
@@ -305,7 +305,6 @@ def test_two_terminals_emulate_and_move_over_the_hub(tmp_path):
 def test_the_can_backend_runs_the_virtual_wam_over_the_hub_and_sees_injected_bus_off(hub):
     """CanBackend and VirtualWam (held arm) on two socketcand connections: start-up,
     cycles with every reply, and a bus-off error frame from the hub trips ``bus_off``."""
-    from wamctl.backend import Status
     from wamctl.drivers.can import CanBackend, HeldArm, VirtualWam
     from wamctl.robot import HOME
 
@@ -317,11 +316,7 @@ def test_the_can_backend_runs_the_virtual_wam_over_the_hub_and_sees_injected_bus
     try:
         run_cycles_at_home(backend, 50)
         hub.inject_error("can0", 0x040)
-        for _ in range(20):
-            backend.read()
-            if backend.write(np.zeros(7)) is Status.ERROR:
-                break
-        assert backend.fault is not None and backend.fault.kind == "bus_off", backend.fault
+        assert_bus_off_within(backend)
     finally:
         backend.close()
         backend._given_bus.shutdown()

@@ -16,11 +16,9 @@ import time
 from pathlib import Path
 
 import can
-import numpy as np
 import pytest
-from can_rig import run_cycles_at_home
+from can_rig import assert_bus_off_within, run_cycles_at_home
 
-from wamctl.backend import Status
 from wamctl.drivers.can import CanBackend, HeldArm, VirtualWam
 from wamctl.drivers.can import protocol as p
 from wamctl.drivers.can.emulator.on_hub import HubBus
@@ -71,11 +69,7 @@ def test_the_can_backend_runs_the_virtual_wam_on_the_bus_it_serves_and_a_sniffer
         assert replies <= set(heard) and sum(i in replies for i in heard) >= 7 * 50, \
             "the pucks' replies reach every client, not only the host"
         wam.send_error_frame(p.CAN_ERR_BUSOFF)
-        for _ in range(20):
-            backend.read()
-            if backend.write(np.zeros(7)) is Status.ERROR:
-                break
-        assert backend.fault is not None and backend.fault.kind == "bus_off", backend.fault
+        assert_bus_off_within(backend)
     finally:
         backend.close()
         backend._given_bus.shutdown()
